@@ -1,0 +1,165 @@
+"""SD2AILConfig: every field of SD2AIL (Li et al., 2025) with the paper symbol it implements.
+
+Defaults follow the paper where it is explicit and the reference code (positron-lpc/SD2AIL) where it is silent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.optim.optimizers import AdamConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+REWARD_SOURCES = ("discriminator", "env")
+DISCRIMINATOR_TYPES = ("diffusion", "mlp")
+
+
+@PreTrainedConfig.register_subclass("sd2ail")
+@dataclass
+class SD2AILConfig(PreTrainedConfig):
+    """Configuration of the SD2AIL policy (SAC learner + diffusion discriminator + pseudo-experts + PEDR)."""
+
+    # --- variants (one switch each; the paper's rows and ablations) ---
+    reward_source: str = "discriminator"  # "discriminator": r = -log(1 - D(s,a)); "env": plain SAC (trains experts)
+    discriminator_type: str = "diffusion"  # "diffusion": D = mean_t exp(-L_diff) (DiffAIL/SD2AIL); "mlp": GAIL-style
+    use_pseudo_experts: bool = True  # synthesise pseudo-experts by reverse diffusion and train D on them
+    use_pedr: bool = True  # prioritized expert demonstration replay; False: uniform sampling, unit weights
+    behavior_cloning: bool = False  # BC row: the actor maximises log pi(a_E|s_E) on the experts; no env, no D, no Q
+
+    # --- task and data (resolved from lerobot-train's --env / --dataset when left unset) ---
+    env_task: str | None = None  # Gymnasium id the policy collects from (default: --env.task, then the dataset's task)
+    env_task_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)  # passed to gym.make
+    expert_episodes: list[int] | None = None  # real expert trajectories (default: --dataset.episodes, then all)
+    ignore_terminations: bool = False  # True: the reference's old-gym behaviour (bootstrap through terminations)
+    action_low: list[float] | None = None  # env action bounds (filled from the env's action space)
+    action_high: list[float] | None = None
+    obs_std_floor: float = 1e-2  # lower bound on the expert std used to normalise observations
+
+    # --- diffusion model over x = (s, a) (paper Sec. 3; reference MLP noise predictor) ---
+    diffusion_steps: int = 10  # T
+    beta_start: float = 1e-4  # beta_1 of the linear schedule
+    beta_end: float = 2e-2  # beta_T
+    disc_hidden_dim: int = 256  # width of the noise predictor eps_phi (reference: 256 Hopper, 128 others)
+    disc_num_layers: int = 3  # hidden Linear+Mish blocks of eps_phi
+    time_embed_dim: int = 16  # sinusoidal embedding of t
+    disc_lr: float = 3e-5  # Adam lr of the discriminator (reference)
+    disc_betas: tuple[float, float] = (0.9, 0.999)
+    gradient_penalty_weight: float = 0.0  # lambda_GP (reference: 0 Hopper, 1e-3 Walker2d, 0.1 HalfCheetah/Ant)
+    reward_eps: float = 1e-6  # D clamped into [eps, 1 - eps] so r = -log(1 - D) stays finite
+    reward_scale: float = 2.0  # SAC reward scale applied to the surrogate reward (reference)
+
+    # --- pseudo-expert synthesis (paper Sec. 3.2) ---
+    num_generated_per_update: int = 256  # reverse-diffused samples per update, kept only if D > tau
+    tau_init: float = 1.0  # tau before the first real-expert batch (nothing is admitted)
+    pseudo_buffer_capacity: int = 100_000  # pooled FIFO pseudo-expert buffer
+    pseudo_to_real_ratio: int = 7  # pseudo : real experts per discriminator batch (7k : k)
+
+    # --- PEDR (paper Sec. 3.3) ---
+    expert_batch_size: int = 64  # k real experts per discriminator batch, split evenly over trajectories
+    zeta: float = 0.7  # P(i) = p_i^zeta / sum_k p_k^zeta
+    eta_start: float = 0.4  # w_i = (N P(i))^-eta / max_j w_j, eta annealed linearly ...
+    eta_end: float = 1.0  # ... to eta_end over the run
+    eta_anneal_steps: int | None = None  # updates over which eta anneals (default: lerobot-train --steps)
+    priority_eps: float = 0.01  # p_i = min(|1 - D_i| + eps, 1)
+
+    # --- SAC learner ---
+    actor_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
+    critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    temperature_lr: float = 3e-4
+    sac_betas: tuple[float, float] = (0.25, 0.999)  # reference code; plain-SAC expert presets use (0.9, 0.999)
+    discount: float = 0.99  # gamma
+    polyak_tau: float = 0.005  # target networks: theta' <- tau theta + (1 - tau) theta'
+    init_temperature: float = 0.2  # alpha_0, tuned automatically
+    target_entropy_scale: float = 0.5  # target entropy = -scale * |A| (reference: -|A|/2)
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    agent_batch_size: int = 256
+    replay_capacity: int = 1_000_000
+    warmup_steps: int = 5000  # uniformly random env steps before the first update
+    env_steps_per_update: int = 1  # inverse update-to-data ratio
+    disc_updates_every: int = 1  # discriminator (and synthesis) every N updates
+
+    # --- logging ---
+    log_freq: int = 1000  # console/wandb log of SD2AIL metrics every N updates (0: never)
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.reward_source not in REWARD_SOURCES:
+            raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got '{self.reward_source}'")
+        if self.discriminator_type not in DISCRIMINATOR_TYPES:
+            raise ValueError(f"discriminator_type must be one of {DISCRIMINATOR_TYPES}, got '{self.discriminator_type}'")
+        if self.diffusion_steps < 1:
+            raise ValueError(f"diffusion_steps (T) must be >= 1, got {self.diffusion_steps}")
+        if not 0.0 < self.beta_start < self.beta_end < 1.0:
+            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
+        if self.expert_batch_size < 1 or self.agent_batch_size < 1:
+            raise ValueError("expert_batch_size and agent_batch_size must be >= 1")
+        if self.env_steps_per_update < 1 or self.disc_updates_every < 1:
+            raise ValueError("env_steps_per_update and disc_updates_every must be >= 1")
+
+    @property
+    def uses_discriminator(self) -> bool:
+        """Whether a discriminator is trained (every variant but plain SAC and BC)."""
+        return self.reward_source == "discriminator" and not self.behavior_cloning
+
+    @property
+    def uses_pseudo_experts(self) -> bool:
+        """Pseudo-experts need a diffusion model to sample from."""
+        return self.uses_discriminator and self.use_pseudo_experts and self.discriminator_type == "diffusion"
+
+    @property
+    def pseudo_batch_size(self) -> int:
+        return self.pseudo_to_real_ratio * self.expert_batch_size
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        """One Adam; each part (discriminator, critic, actor, temperature) is a param group with its own lr/betas."""
+        return AdamConfig(lr=self.critic_lr, betas=self.sac_betas, weight_decay=0.0, grad_clip_norm=0.0)
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        if OBS_STATE not in self.input_features:
+            images = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+            found = f"image-only features {images}" if images else f"features {sorted(self.input_features)}"
+            raise ValueError(f"sd2ail needs a state observation '{OBS_STATE}' in the dataset; it has {found}")
+        if ACTION not in self.output_features:
+            raise ValueError(f"sd2ail needs an '{ACTION}' feature in the dataset; it has {sorted(self.output_features)}")
+        if len(self.input_features[OBS_STATE].shape) != 1 or len(self.output_features[ACTION].shape) != 1:
+            raise ValueError(
+                f"sd2ail needs 1-D '{OBS_STATE}' and '{ACTION}', got shapes "
+                f"{self.input_features[OBS_STATE].shape} and {self.output_features[ACTION].shape}"
+            )
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.input_features[OBS_STATE].shape[0])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.output_features[ACTION].shape[0])

@@ -1,0 +1,167 @@
+"""The `mujoco` LeRobot env type: any Gymnasium MuJoCo task with dict observations LeRobot understands."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco is imported
+
+import gymnasium as gym
+import numpy as np
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+GYM_NAMESPACE = "lerobot_sd2ail"
+PAPER_TASKS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5")
+TaskKwargs = dict[str, bool | int | float | str]
+
+
+class UnknownTaskError(ValueError):
+    """Raised when a task id is not a registered Gymnasium environment."""
+
+
+def task_spec(task: str) -> gym.envs.registration.EnvSpec:
+    """The Gymnasium spec of `task`, or a clear error listing the paper's tasks."""
+    try:
+        return gym.spec(task)
+    except gym.error.Error as e:
+        raise UnknownTaskError(
+            f"unknown task '{task}': not a registered Gymnasium environment (try one of {', '.join(PAPER_TASKS)})"
+        ) from e
+
+
+def make_task_env(task: str, task_kwargs: TaskKwargs | None = None, **render: Any) -> gym.Env:
+    """The raw Gymnasium env of `task` with its own TimeLimit (used for collection and recording)."""
+    task_spec(task)
+    return gym.make(task, **(task_kwargs or {}), **render)
+
+
+def task_dims(task: str, task_kwargs: TaskKwargs | None = None) -> tuple[int, int]:
+    """(observation dim, action dim) read from the real env's spaces."""
+    env = make_task_env(task, task_kwargs)
+    try:
+        return int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    finally:
+        env.close()
+
+
+class LeRobotMujocoWrapper(gym.Wrapper):
+    """Dict observations {"agent_pos"}, `info["is_success"]`, and cheap, sparse rendering.
+
+    MuJoCo's headless renderer costs ~100 ms a frame on CPU whatever the size, so only every
+    `render_every`-th `render()` call draws a new frame (the others repeat it); 0 draws nothing (black frames).
+    """
+
+    def __init__(self, env: gym.Env, task: str, render_every: int, width: int, height: int):
+        super().__init__(env)
+        self.task = task
+        self.task_description = task
+        self.render_every = render_every
+        self._blank = np.zeros((height, width, 3), dtype=np.uint8)
+        self._frame = self._blank
+        self._render_calls = 0
+        self.observation_space = gym.spaces.Dict(
+            {"agent_pos": gym.spaces.Box(-np.inf, np.inf, env.observation_space.shape, dtype=np.float32)}
+        )
+
+    def _obs(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        return {"agent_pos": np.asarray(obs, dtype=np.float32)}
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self._render_calls = 0
+        info["is_success"] = False
+        return self._obs(obs), info
+
+    def step(self, action: np.ndarray):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["is_success"] = False
+        return self._obs(obs), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        if self.render_every > 0 and self._render_calls % self.render_every == 0:
+            self._frame = self.env.render()
+        self._render_calls += 1
+        return self._frame if self.render_every > 0 else self._blank
+
+
+def make_lerobot_env(
+    task: str,
+    task_kwargs: TaskKwargs | None = None,
+    render_every: int = 50,
+    render_width: int = 64,
+    render_height: int = 64,
+) -> gym.Env:
+    """Gymnasium entry point of `lerobot_sd2ail/<task>` (TimeLimit is added by gym.make from the spec)."""
+    render = {"render_mode": "rgb_array", "width": render_width, "height": render_height} if render_every else {}
+    inner = make_task_env(task, task_kwargs, **render).unwrapped
+    return LeRobotMujocoWrapper(inner, task, render_every, render_width, render_height)
+
+
+def register_task(task: str) -> str:
+    """Register `lerobot_sd2ail/<task>` with Gymnasium (idempotent) and return that id."""
+    spec = task_spec(task)
+    gym_id = f"{GYM_NAMESPACE}/{task}"
+    if gym_id not in gym.registry:
+        gym.register(
+            id=gym_id,
+            entry_point=f"{__name__}:make_lerobot_env",
+            max_episode_steps=spec.max_episode_steps,
+            kwargs={"task": task},
+        )
+    return gym_id
+
+
+@EnvConfig.register_subclass("mujoco")
+@dataclass
+class MujocoEnv(EnvConfig):
+    """`--env.type=mujoco --env.task=Hopper-v5`: any Gymnasium MuJoCo task, features read from its spaces."""
+
+    task: str | None = "Hopper-v5"
+    fps: int = 0  # 0: the task's own control frequency (metadata render_fps)
+    episode_length: int | None = None  # None: the task's own TimeLimit
+    task_kwargs: TaskKwargs = field(default_factory=dict)  # passed to gym.make, e.g. Ant's include_cfrc_ext_in_observation
+    render_every: int = 50  # draw a real frame every N render calls (0: black frames, no OpenGL)
+    render_width: int = 64
+    render_height: int = 64
+
+    def __post_init__(self) -> None:
+        if self.task is None:
+            raise UnknownTaskError("--env.task is required for --env.type=mujoco (e.g. Hopper-v5)")
+        register_task(self.task)
+        env = make_task_env(self.task, self.task_kwargs)
+        try:
+            obs_dim = int(np.prod(env.observation_space.shape))
+            act_dim = int(np.prod(env.action_space.shape))
+            if self.fps <= 0:
+                self.fps = int(round(env.metadata.get("render_fps", 30)))
+        finally:
+            env.close()
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(act_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(obs_dim,)),
+        }
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+
+    @property
+    def package_name(self) -> str:
+        return __name__
+
+    @property
+    def gym_id(self) -> str:
+        return f"{GYM_NAMESPACE}/{self.task}"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        kwargs: dict[str, Any] = {
+            "task_kwargs": dict(self.task_kwargs),
+            "render_every": self.render_every,
+            "render_width": self.render_width,
+            "render_height": self.render_height,
+        }
+        if self.episode_length is not None:
+            kwargs["max_episode_steps"] = self.episode_length
+        return kwargs
