@@ -83,6 +83,9 @@ class SD2AILConfig(PreTrainedConfig):
     env_steps_per_update: int = 1  # inverse update-to-data ratio
     disc_updates_every: int = 1  # discriminator (and synthesis) every N updates
 
+    # --- runtime ---
+    torch_threads: int | None = 1  # torch.set_num_threads for the training process (RL here is update-bound)
+
     # --- logging ---
     log_freq: int = 1000  # console/wandb log of SD2AIL metrics every N updates (0: never)
 

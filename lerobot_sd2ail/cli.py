@@ -1,0 +1,248 @@
+"""`lerobot-sd2ail`: the plugin's verbs. Each verb is one `add_<verb>` function registered in VERBS."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import inspect
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
+from lerobot.utils.random_utils import set_seed
+from tqdm import tqdm
+
+from lerobot_sd2ail.datasets import (
+    DatasetValidationError,
+    Trajectories,
+    check_new_root,
+    convert_dataset,
+    read_sd2ail_metadata,
+    task_info,
+    write_expert_dataset,
+)
+from lerobot_sd2ail.envs import TaskKwargs, make_task_env
+
+Policy = Callable[[np.ndarray], Any]  # observation -> action; an optional `reset()` runs before each episode
+
+
+def _deterministic_kwargs(fn: Callable, deterministic: bool, name: str) -> dict[str, bool]:
+    """`{"deterministic": flag}` if `fn` takes that keyword; asking a policy that does not for it is an error."""
+    if "deterministic" in inspect.signature(fn).parameters:
+        return {"deterministic": deterministic}
+    if deterministic:
+        raise DatasetValidationError(f"--deterministic: {name} takes no 'deterministic' argument")
+    return {}
+
+
+class LeRobotPolicy:
+    """A LeRobot checkpoint as an observation -> action function: preprocessor, select_action, postprocessor."""
+
+    def __init__(self, path: Path, task: str, task_kwargs: TaskKwargs | None, deterministic: bool):
+        if not (path / "config.json").is_file():
+            raise DatasetValidationError(f"--policy {path} has no config.json (pass a pretrained_model folder)")
+        self.config = PreTrainedConfig.from_pretrained(path)
+        obs_dim, act_dim, _ = task_info(task, task_kwargs)
+        for features, key, dim in ((self.config.input_features, OBS_STATE, obs_dim),
+                                   (self.config.output_features, ACTION, act_dim)):
+            shape = features[key].shape if key in features else None
+            if shape != (dim,):
+                raise DatasetValidationError(f"policy {path} has {key} of shape {shape} but {task} needs ({dim},)")
+        self.policy = get_policy_class(self.config.type).from_pretrained(path, config=self.config)
+        self.policy.eval()
+        device = {"device_processor": {"device": str(self.config.device)}}  # this machine's device, as in lerobot-eval
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            self.config, pretrained_path=str(path), preprocessor_overrides=device
+        )
+        self.kwargs = _deterministic_kwargs(self.policy.select_action, deterministic, f"policy {path}")
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    @torch.inference_mode()
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        state = torch.from_numpy(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
+        action = self.postprocessor(self.policy.select_action(self.preprocessor({OBS_STATE: state}), **self.kwargs))
+        return action.squeeze(0).cpu().numpy()
+
+
+def load_policy(spec: str, task: str, task_kwargs: TaskKwargs | None = None, deterministic: bool = False) -> Policy:
+    """A LeRobot checkpoint folder, or `module:function` (imported with the current directory on sys.path)."""
+    path = Path(spec)
+    if path.is_dir():
+        return LeRobotPolicy(path / "pretrained_model" if (path / "pretrained_model").is_dir() else path,
+                             task, task_kwargs, deterministic)
+    module_name, _, function_name = spec.partition(":")
+    if not module_name or not function_name:
+        raise DatasetValidationError(f"--policy {spec} is neither a checkpoint folder nor module:function")
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        if e.name != module_name and not module_name.startswith(f"{e.name}."):
+            raise  # the module exists but one of its own imports is missing
+        raise DatasetValidationError(f"--policy {spec}: no module named '{module_name}'") from e
+    function = getattr(module, function_name, None)
+    if not callable(function):
+        raise DatasetValidationError(f"--policy {spec}: module '{module_name}' has no function '{function_name}'")
+    kwargs = _deterministic_kwargs(function, deterministic, spec)
+    return lambda observation: function(observation, **kwargs)
+
+
+def _checked_action(raw: Any, act_dim: int, task: str, episode: int, step: int) -> np.ndarray:
+    action = np.asarray(raw)
+    where = f"at episode {episode} step {step}"
+    if action.dtype.kind not in "fiu" or action.size != act_dim:
+        raise DatasetValidationError(
+            f"policy returned an action of shape {action.shape} and dtype {action.dtype} {where} "
+            f"but {task} actions have shape ({act_dim},)"
+        )
+    action = action.reshape(act_dim).astype(np.float32)
+    if not np.isfinite(action).all():
+        raise DatasetValidationError(f"policy returned a non-finite action {action.tolist()} {where}")
+    return action
+
+
+def rollout(
+    policy: Policy,
+    task: str,
+    episodes: int,
+    seed: int,
+    task_kwargs: TaskKwargs | None = None,
+    max_steps: int | None = None,
+) -> Trajectories:
+    """Run `policy` for `episodes` episodes of `task`: episode i resets with seed + i; global RNGs get `seed`."""
+    _, act_dim, _ = task_info(task, task_kwargs)
+    set_seed(seed)
+    env = make_task_env(task, task_kwargs, **({"max_episode_steps": max_steps} if max_steps else {}))
+    frames: dict[str, list] = {"obs": [], "act": [], "rew": [], "term": [], "trunc": []}
+    lengths = []
+    try:
+        with tqdm(total=episodes, desc=f"record {task}", unit="episode") as bar:
+            for episode in range(episodes):
+                if callable(getattr(policy, "reset", None)):
+                    policy.reset()
+                obs, _ = env.reset(seed=seed + episode)
+                step, done, episode_return = 0, False, 0.0
+                while not done:
+                    action = _checked_action(policy(obs), act_dim, task, episode, step)
+                    next_obs, reward, terminated, truncated, _ = env.step(action)
+                    for key, value in zip(frames, (obs, action, reward, terminated, truncated)):
+                        frames[key].append(value)
+                    obs, step, done = next_obs, step + 1, terminated or truncated
+                    episode_return += reward
+                lengths.append(step)
+                bar.set_postfix(steps=step, ret=f"{episode_return:.1f}", refresh=False)
+                bar.update()
+    finally:
+        env.close()
+    return Trajectories(
+        np.asarray(frames["obs"], dtype=np.float32), np.asarray(frames["act"], dtype=np.float32).reshape(-1, act_dim),
+        np.asarray(frames["rew"], dtype=np.float32), np.asarray(frames["term"], dtype=bool),
+        np.asarray(frames["trunc"], dtype=bool), np.asarray(lengths, dtype=np.int64),
+    )
+
+
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({e})") from e
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _add_output_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", required=True, help="Gymnasium task id, e.g. Hopper-v5")
+    parser.add_argument("--task-kwargs", type=_json_object, default={}, help="JSON object passed to gym.make")
+    parser.add_argument("--repo-id", required=True, help="dataset repo id, e.g. user/hopper-expert")
+    parser.add_argument("--root", type=Path, help="output folder (must not exist; default $HF_LEROBOT_HOME/<repo-id>)")
+
+
+def _output_root(args: argparse.Namespace) -> Path:
+    return args.root if args.root is not None else HF_LEROBOT_HOME / args.repo_id
+
+
+def _report(root: Path, lengths: Sequence[int], returns: Sequence[float]) -> None:
+    print(f"wrote {len(lengths)} episodes ({int(sum(lengths))} frames) to {root}; "
+          f"return mean {np.mean(returns):.2f}, min {np.min(returns):.2f}, max {np.max(returns):.2f}")
+
+
+def run_record(args: argparse.Namespace) -> int:
+    root = _output_root(args)
+    check_new_root(root)
+    policy = load_policy(args.policy, args.task, args.task_kwargs, args.deterministic)
+    data = rollout(policy, args.task, args.episodes, args.seed, args.task_kwargs, args.max_steps)
+    provenance = {"source": {"type": "policy", "policy": args.policy, "deterministic": args.deterministic},
+                  "seed": args.seed, "max_episode_steps": args.max_steps}
+    write_expert_dataset(data, args.repo_id, root, args.task, args.task_kwargs, provenance)
+    _report(root, data.lengths, data.returns)
+    return 0
+
+
+def add_record(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("record", help="roll out a policy into an expert LeRobotDataset")
+    parser.add_argument("--policy", required=True, help="LeRobot checkpoint folder or module:function (obs -> action)")
+    parser.add_argument("--episodes", type=_positive_int, required=True, help="number of episodes to record")
+    parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
+    parser.add_argument("--max-steps", type=_positive_int, help="episode time limit (default: the task's)")
+    parser.add_argument("--deterministic", action="store_true", help="pass deterministic=True to the policy")
+    _add_output_options(parser)
+    parser.set_defaults(run=run_record)
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    root = convert_dataset(args.source, args.task, args.repo_id, _output_root(args), args.task_kwargs, args.keep_best)
+    metadata = read_sd2ail_metadata(root)
+    _report(root, metadata["episode_lengths"], metadata["episode_returns"])
+    return 0
+
+
+def add_convert(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("convert", help="convert a D4RL HDF5 file or a Minari folder")
+    parser.add_argument("--source", type=Path, required=True, help="D4RL .hdf5 file or Minari dataset folder")
+    parser.add_argument("--keep-best", type=_positive_int, help="keep only the N episodes with the highest return")
+    _add_output_options(parser)
+    parser.set_defaults(run=run_convert)
+
+
+VERBS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (add_record, add_convert)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lerobot-sd2ail", description="Expert LeRobotDatasets for SD2AIL.")
+    subparsers = parser.add_subparsers(dest="verb", required=True)
+    for add_verb in VERBS:
+        add_verb(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one verb; a bad input prints `error: <message>` to stderr and returns 2."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except DatasetValidationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,427 @@
+"""Expert LeRobotDatasets (v3.0): record, convert (D4RL / Minari HDF5), validate, and load for training.
+
+Every dataset holds `observation.state`, `action`, `next.reward`, `next.done` (= terminated) and
+`next.truncated` per frame, the Gymnasium task id as the frame's task, and `meta/sd2ail.json` (task, task kwargs,
+source, seed, per-episode returns and lengths). Nothing reaches disk before `validate_arrays` has passed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pyarrow as pa
+import pyarrow.dataset as pads
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.datasets.utils import load_info, load_tasks
+from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
+from lerobot.utils.utils import SuppressProgressBars
+from tqdm import tqdm
+
+from lerobot_sd2ail.envs import TaskKwargs, UnknownTaskError, make_task_env
+
+REWARD = "next.reward"
+DONE = "next.done"
+TRUNCATED = "next.truncated"
+METADATA_PATH = "meta/sd2ail.json"
+D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+MINARI_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
+
+
+class DatasetValidationError(ValueError):
+    """Expert data that does not fit its task, or a bad input to record/convert; the message is one line."""
+
+
+@dataclass
+class Trajectories:
+    """Consecutive episodes as flat per-frame arrays (what record/convert write)."""
+
+    observations: np.ndarray  # (N, obs_dim)
+    actions: np.ndarray  # (N, act_dim)
+    rewards: np.ndarray  # (N,)
+    terminated: np.ndarray  # (N,) bool
+    truncated: np.ndarray  # (N,) bool
+    lengths: np.ndarray  # (episodes,) int64, summing to N
+
+    @property
+    def bounds(self) -> list[tuple[int, int]]:
+        ends = np.cumsum(self.lengths)
+        return [(int(end - n), int(end)) for n, end in zip(self.lengths, ends)]
+
+    @property
+    def returns(self) -> list[float]:
+        """Per-episode sums of the rewards as stored (float32)."""
+        rewards = np.asarray(self.rewards, dtype=np.float32).astype(np.float64)
+        return [float(rewards[s:e].sum()) for s, e in self.bounds]
+
+    def select(self, episodes: Sequence[int]) -> Trajectories:
+        """The given episodes, in the given order."""
+        rows = np.concatenate([np.arange(*self.bounds[i]) for i in episodes]).astype(np.int64)
+        return Trajectories(
+            self.observations[rows], self.actions[rows], self.rewards[rows], self.terminated[rows],
+            self.truncated[rows], self.lengths[list(episodes)],
+        )
+
+
+@dataclass
+class ExpertArrays:
+    """Selected episodes of an expert dataset, in memory, in dataset order."""
+
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    episode_index: np.ndarray  # (N,) int64: the dataset's episode index of each frame
+    episode_bounds: list[tuple[int, int]]  # [start, end) of each selected episode in these arrays
+    task: str | None
+
+
+def task_info(task: str, task_kwargs: TaskKwargs | None = None) -> tuple[int, int, int]:
+    """(obs_dim, act_dim, fps) of `task`, read from the real env's spaces and metadata."""
+    try:
+        env = make_task_env(task, task_kwargs)
+    except UnknownTaskError as e:
+        raise DatasetValidationError(str(e)) from e
+    except (TypeError, gym.error.Error) as e:
+        raise DatasetValidationError(f"{task} does not accept task kwargs {task_kwargs}: {e}") from e
+    try:
+        spaces = {"observations": env.observation_space, "actions": env.action_space}
+        for name, space in spaces.items():
+            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+                raise DatasetValidationError(f"{task} {name} are {space}, but expert datasets need 1-D Box spaces")
+        fps = int(round(env.metadata.get("render_fps", 30)))
+        return env.observation_space.shape[0], env.action_space.shape[0], fps
+    finally:
+        env.close()
+
+
+def _check_matrix(name: str, values: np.ndarray, dim: int, task: str, what: str) -> None:
+    if values.dtype.kind not in "fiu":
+        raise DatasetValidationError(f"{name} has dtype {values.dtype} but {task} {what} are real numbers")
+    if values.ndim != 2:
+        raise DatasetValidationError(f"{name} has shape {values.shape} but {task} {what} need shape (frames, {dim})")
+    if values.shape[1] != dim:
+        raise DatasetValidationError(f"{name} has dim {values.shape[1]} but {task} {what} have dim {dim}")
+
+
+def _check_finite(name: str, values: np.ndarray, lengths: np.ndarray) -> None:
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if bad.any():
+        frame = int(np.flatnonzero(bad)[0])
+        episode = int(np.searchsorted(np.cumsum(lengths), frame, side="right"))
+        raise DatasetValidationError(
+            f"{name} has {int(bad.sum())} frames with NaN/inf values, the first at frame {frame} (episode {episode})"
+        )
+
+
+def _check_arrays(
+    observations: np.ndarray,
+    actions: np.ndarray,
+    episode_lengths: Sequence[int],
+    task: str,
+    dims: tuple[int, int],
+    rewards: np.ndarray | None,
+) -> None:
+    lengths = np.asarray(episode_lengths, dtype=np.int64)
+    if len(lengths) == 0:
+        raise DatasetValidationError(f"there are no episodes ({len(observations)} frames)")
+    _check_matrix(OBS_STATE, observations, dims[0], task, "observations")
+    _check_matrix(ACTION, actions, dims[1], task, "actions")
+    frames = len(observations)
+    if len(actions) != frames:
+        raise DatasetValidationError(f"{ACTION} has {len(actions)} frames but {OBS_STATE} has {frames}")
+    if rewards is not None and rewards.shape not in ((frames,), (frames, 1)):
+        raise DatasetValidationError(f"{REWARD} has shape {rewards.shape} but {OBS_STATE} has {frames} frames")
+    if (lengths <= 0).any():
+        raise DatasetValidationError(f"episode {int(np.flatnonzero(lengths <= 0)[0])} is empty (0 frames)")
+    if lengths.sum() != frames:
+        raise DatasetValidationError(f"episode lengths sum to {int(lengths.sum())} but there are {frames} frames")
+    _check_finite(OBS_STATE, observations, lengths)
+    _check_finite(ACTION, actions, lengths)
+    if rewards is not None:
+        _check_finite(REWARD, rewards, lengths)
+
+
+def validate_arrays(
+    observations: np.ndarray,
+    actions: np.ndarray,
+    episode_lengths: Sequence[int],
+    task: str,
+    task_kwargs: TaskKwargs | None = None,
+    rewards: np.ndarray | None = None,
+) -> None:
+    """Check expert frames against `task`'s spaces: dims, dtypes, finite values, non-empty episodes."""
+    obs_dim, act_dim, _ = task_info(task, task_kwargs)
+    _check_arrays(np.asarray(observations), np.asarray(actions), episode_lengths, task, (obs_dim, act_dim),
+                  None if rewards is None else np.asarray(rewards))
+
+
+def read_sd2ail_metadata(root: str | Path) -> dict | None:
+    """The `meta/sd2ail.json` of the dataset at `root`, or None if it has none."""
+    path = Path(root) / METADATA_PATH
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def check_new_root(root: Path) -> None:
+    """Refuse an output folder that already exists (datasets are never overwritten or merged)."""
+    if root.exists():
+        raise DatasetValidationError(f"output folder {root} already exists; choose a new --root")
+
+
+def _expert_features(obs_dim: int, act_dim: int) -> dict[str, dict]:
+    types = {OBS_STATE: ("float32", obs_dim), ACTION: ("float32", act_dim), REWARD: ("float32", 1),
+             DONE: ("bool", 1), TRUNCATED: ("bool", 1)}
+    return {key: {"dtype": dtype, "shape": (dim,), "names": None} for key, (dtype, dim) in types.items()}
+
+
+def write_expert_dataset(
+    data: Trajectories,
+    repo_id: str,
+    root: str | Path,
+    task: str,
+    task_kwargs: TaskKwargs | None = None,
+    provenance: dict[str, Any] | None = None,
+) -> Path:
+    """Validate `data` for `task`, then write it as a new LeRobotDataset at `root` with `meta/sd2ail.json`.
+
+    `provenance` (source, seed, ...) is stored in the metadata file. If writing fails, the folders this call
+    created are removed.
+    """
+    root = Path(root)
+    check_new_root(root)
+    obs_dim, act_dim, fps = task_info(task, task_kwargs)
+    _check_arrays(data.observations, data.actions, data.lengths, task, (obs_dim, act_dim), data.rewards)
+    frames = len(data.observations)
+    for name, flags in ((DONE, data.terminated), (TRUNCATED, data.truncated)):
+        if np.shape(flags) not in ((frames,), (frames, 1)):
+            raise DatasetValidationError(f"{name} has shape {np.shape(flags)} but there are {frames} frames")
+    metadata = {"task": task, "task_kwargs": dict(task_kwargs or {}), **(provenance or {}),
+                "episode_returns": data.returns, "episode_lengths": [int(n) for n in data.lengths]}
+    metadata_text = json.dumps(metadata, indent=2) + "\n"  # before writing anything: provenance must be JSON
+    columns = {
+        OBS_STATE: np.asarray(data.observations, dtype=np.float32),
+        ACTION: np.asarray(data.actions, dtype=np.float32),
+        REWARD: np.asarray(data.rewards, dtype=np.float32).reshape(-1, 1),
+        DONE: np.asarray(data.terminated, dtype=bool).reshape(-1, 1),
+        TRUNCATED: np.asarray(data.truncated, dtype=bool).reshape(-1, 1),
+    }
+    created = root
+    while not created.parent.exists():
+        created = created.parent
+    dataset: LeRobotDataset | None = None
+    try:
+        dataset = LeRobotDataset.create(repo_id, fps, _expert_features(obs_dim, act_dim), root=root, use_videos=False)
+        with SuppressProgressBars(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # LeRobot's stats: bool -> uint8 histograms
+            warnings.filterwarnings("ignore", "Conversion of an array with ndim > 0", DeprecationWarning)  # (1,) cells
+            for start, end in tqdm(data.bounds, desc=f"write {root.name}", unit="episode", disable=None):
+                for t in range(start, end):
+                    dataset.add_frame({key: values[t] for key, values in columns.items()} | {"task": task})
+                dataset.save_episode()
+        dataset.finalize()
+        (root / METADATA_PATH).write_text(metadata_text)
+    except BaseException:
+        if dataset is not None:
+            with contextlib.suppress(Exception):
+                dataset.finalize()  # LeRobot's buffered writers would re-create files when garbage-collected
+        shutil.rmtree(created, ignore_errors=True)
+        raise
+    return root
+
+
+def _close_open_episodes(data: Trajectories) -> Trajectories:
+    """Mark the last frame of an episode that neither terminated nor timed out (e.g. a cut-off tail) truncated."""
+    ends = (np.cumsum(data.lengths) - 1)[data.lengths > 0]
+    data.truncated[ends[~data.terminated[ends]]] = True
+    return data
+
+
+def _h5_array(group: h5py.Group, key: str, where: str) -> np.ndarray:
+    if key not in group:
+        raise DatasetValidationError(f"{where} has no '{key}' (found: {', '.join(sorted(group.keys())) or 'nothing'})")
+    if not isinstance(group[key], h5py.Dataset):
+        raise DatasetValidationError(f"{where}/{key} is a group, but only flat arrays (Box spaces) are supported")
+    return group[key][()]
+
+
+def _per_step(where: str, arrays: dict[str, np.ndarray], scalars: Sequence[str]) -> dict[str, np.ndarray]:
+    """`arrays` with one row per action checked, and the per-step scalars (rewards, flags) made 1-D."""
+    frames = len(arrays["actions"])
+    for key, values in arrays.items():
+        if values.shape[:1] != (frames,) or (key in scalars and values.shape not in ((frames,), (frames, 1))):
+            raise DatasetValidationError(f"{where}/{key} has shape {values.shape} but there are {frames} actions")
+    return {key: values.reshape(frames) if key in scalars else values for key, values in arrays.items()}
+
+
+def read_d4rl(path: Path) -> Trajectories:
+    """A D4RL-layout HDF5 file, split into episodes after each terminal or timeout (a tail is an episode too)."""
+    with h5py.File(path, "r") as f:
+        arrays = _per_step(str(path), {key: _h5_array(f, key, str(path)) for key in D4RL_KEYS}, D4RL_KEYS[2:])
+    frames = len(arrays["actions"])
+    terminated, truncated = arrays["terminals"].astype(bool), arrays["timeouts"].astype(bool)
+    ends = np.flatnonzero(terminated | truncated) + 1
+    if len(ends) == 0 or ends[-1] != frames:
+        ends = np.append(ends, frames)
+    lengths = np.diff(ends, prepend=0).astype(np.int64)
+    return _close_open_episodes(
+        Trajectories(arrays["observations"], arrays["actions"], arrays["rewards"], terminated, truncated, lengths)
+    )
+
+
+def read_minari(folder: Path) -> tuple[Trajectories, dict[str, Any]]:
+    """A Minari HDF5 dataset folder (`data/main_data.hdf5` with `episode_<id>` groups) and its metadata.json ids."""
+    metadata_files = [p for p in (folder / "data" / "metadata.json", folder / "metadata.json") if p.is_file()]
+    metadata = json.loads(metadata_files[0].read_text()) if metadata_files else {}
+    if metadata.get("data_format", "hdf5") != "hdf5":
+        raise DatasetValidationError(f"{folder} is in Minari's '{metadata['data_format']}' format; only hdf5 is read")
+    path = folder / "data" / "main_data.hdf5"
+    if not path.is_file():
+        raise DatasetValidationError(f"{folder} is not a Minari HDF5 dataset: {path} does not exist")
+    episodes: list[dict[str, np.ndarray]] = []
+    with h5py.File(path, "r") as f:
+        names = sorted((n for n in f if n.startswith("episode_")), key=lambda n: int(n.removeprefix("episode_")))
+        for name in names:
+            where = f"{path}:{name}"
+            arrays = {key: _h5_array(f[name], key, where) for key in MINARI_KEYS}
+            steps = len(arrays["actions"])
+            if len(arrays["observations"]) != steps + 1:
+                rows = len(arrays["observations"])
+                raise DatasetValidationError(f"{where}/observations has {rows} rows; {steps} actions need {steps + 1}")
+            arrays["observations"] = arrays["observations"][:steps]  # the final observation is not stored
+            episodes.append(_per_step(where, arrays, MINARI_KEYS[2:]))
+    if not episodes:
+        raise DatasetValidationError(f"{path} has no episode_<id> groups")
+    env_spec = metadata.get("env_spec")
+    info = {"dataset_id": metadata.get("dataset_id"), "env_id": json.loads(env_spec).get("id") if env_spec else None}
+    columns = {key: np.concatenate([episode[key] for episode in episodes]) for key in MINARI_KEYS}
+    data = Trajectories(
+        columns["observations"], columns["actions"], columns["rewards"], columns["terminations"].astype(bool),
+        columns["truncations"].astype(bool), np.asarray([len(e["actions"]) for e in episodes], dtype=np.int64),
+    )
+    return _close_open_episodes(data), info
+
+
+def convert_dataset(
+    source: str | Path,
+    task: str,
+    repo_id: str,
+    root: str | Path,
+    task_kwargs: TaskKwargs | None = None,
+    keep_best: int | None = None,
+) -> Path:
+    """Convert a D4RL HDF5 file or a Minari folder into a new expert dataset (optionally the best N episodes)."""
+    source = Path(source)
+    check_new_root(Path(root))
+    if not source.exists():
+        raise DatasetValidationError(f"source {source} does not exist")
+    try:
+        data, info = read_minari(source) if source.is_dir() else (read_d4rl(source), {})
+    except OSError as e:
+        raise DatasetValidationError(f"cannot read {source} as HDF5: {e}") from e
+    kept = list(range(len(data.lengths)))
+    if keep_best is not None:
+        if not 1 <= keep_best <= len(kept):
+            raise DatasetValidationError(f"--keep-best {keep_best} but {source} has {len(kept)} episodes")
+        kept = sorted(np.argsort(-np.asarray(data.returns), kind="stable")[:keep_best].tolist())
+        data = data.select(kept)
+    provenance = {
+        "source": {"type": "minari" if source.is_dir() else "d4rl", "path": str(source.resolve()), **info,
+                   "episodes": kept},
+        "seed": None,
+        "keep_best": keep_best,
+    }
+    return write_expert_dataset(data, repo_id, root, task, task_kwargs, provenance)
+
+
+def _column(table: pa.Table, key: str) -> np.ndarray:
+    column = table.column(key).combine_chunks()
+    if pa.types.is_fixed_size_list(column.type) or pa.types.is_list(column.type):
+        return np.array(column.flatten().to_numpy(zero_copy_only=False)).reshape(len(column), -1)
+    return np.array(column.to_numpy(zero_copy_only=False))
+
+
+def _dataset_task(root: Path, recorded: dict | None) -> str | None:
+    if recorded is not None:
+        return recorded["task"]
+    tasks = load_tasks(root).index.tolist() if (root / "meta" / "tasks.parquet").is_file() else []
+    return tasks[0] if len(tasks) == 1 else None
+
+
+def validate_expert_dataset(
+    dataset: str | Path | LeRobotDataset | LeRobotDatasetMetadata,
+    task: str | None = None,
+    task_kwargs: TaskKwargs | None = None,
+    episodes: Sequence[int] | None = None,
+) -> ExpertArrays:
+    """Check an expert dataset (a root folder or a loaded LeRobotDataset) against `task` and return its arrays.
+
+    `task` defaults to the dataset's own task, `task_kwargs` to those it was recorded with, and `episodes` to the
+    episodes the LeRobotDataset selected (else all). Selected episodes are read once, column-wise, with pyarrow.
+    """
+    root = Path(dataset.root if isinstance(dataset, (LeRobotDataset, LeRobotDatasetMetadata)) else dataset)
+    if episodes is None and isinstance(dataset, LeRobotDataset):
+        episodes = dataset.episodes
+    if not (root / "meta" / "info.json").is_file():
+        raise DatasetValidationError(f"no LeRobotDataset at {root}: {root / 'meta' / 'info.json'} does not exist")
+    info = load_info(root)
+    if info.get("codebase_version") != "v3.0":
+        raise DatasetValidationError(f"{root} is a {info.get('codebase_version')} dataset; LeRobot 0.4.4 reads v3.0")
+    recorded = read_sd2ail_metadata(root)
+    dataset_task = _dataset_task(root, recorded)
+    if task is None and dataset_task is None:
+        raise DatasetValidationError(f"{root} does not name a single Gymnasium task: pass the task explicitly")
+    task = task or dataset_task
+    if task_kwargs is None and recorded is not None and task == dataset_task:
+        task_kwargs = recorded.get("task_kwargs", {})
+    obs_dim, act_dim, _ = task_info(task, task_kwargs)
+    for key, dim, what in ((OBS_STATE, obs_dim, "observations"), (ACTION, act_dim, "actions")):
+        feature = info["features"].get(key)
+        if feature is None:
+            raise DatasetValidationError(f"{root} has no '{key}' feature (features: {', '.join(info['features'])})")
+        if feature["dtype"] != "float32":
+            raise DatasetValidationError(f"{key} has dtype {feature['dtype']} but expert {what} must be float32")
+        if feature["shape"] != (dim,):
+            shape = f"dim {feature['shape'][0]}" if len(feature["shape"]) == 1 else f"shape {feature['shape']}"
+            raise DatasetValidationError(f"{key} has {shape} but {task} {what} have dim {dim}")
+    if recorded is not None and task != dataset_task:
+        raise DatasetValidationError(f"{root} holds {dataset_task} episodes but the task is {task}")
+    total = info["total_episodes"]
+    selected = sorted(set(range(total) if episodes is None else (int(e) for e in episodes)))
+    missing = [e for e in selected if not 0 <= e < total]
+    if missing:
+        raise DatasetValidationError(f"episode {missing[0]} does not exist: {root} has {total} episodes (0-{total-1})")
+    files = sorted(str(p) for p in (root / "data").glob("*/*.parquet"))
+    if not files:
+        raise DatasetValidationError(f"{root} has no data files (data/*/*.parquet)")
+    table = pads.dataset(files, format="parquet").to_table(
+        columns=[OBS_STATE, ACTION, "episode_index"], filter=pads.field("episode_index").isin(selected)
+    )
+    episode_index = _column(table, "episode_index").astype(np.int64)
+    if np.any(np.diff(episode_index) < 0):
+        raise DatasetValidationError(f"{root} frames are not ordered by episode")
+    found, starts, lengths = np.unique(episode_index, return_index=True, return_counts=True)
+    empty = sorted(set(selected) - set(found.tolist()))
+    if empty:
+        raise DatasetValidationError(f"episode {empty[0]} of {root} is empty (0 frames)")
+    observations, actions = _column(table, OBS_STATE).astype(np.float32), _column(table, ACTION).astype(np.float32)
+    _check_arrays(observations, actions, lengths, task, (obs_dim, act_dim), None)
+    bounds = [(int(s), int(s + n)) for s, n in zip(starts, lengths)]
+    return ExpertArrays(observations, actions, episode_index, bounds, task)
+
+
+def load_expert_arrays(
+    repo_id: str,
+    root: str | Path | None = None,
+    episodes: Sequence[int] | None = None,
+    task: str | None = None,
+    task_kwargs: TaskKwargs | None = None,
+) -> ExpertArrays:
+    """The validated in-memory arrays of a local expert dataset (`root` defaults to $HF_LEROBOT_HOME/repo_id)."""
+    return validate_expert_dataset(Path(root) if root else HF_LEROBOT_HOME / repo_id, task, task_kwargs, episodes)

@@ -1,0 +1,143 @@
+"""A small DDPM over x = (s, a): noise schedule, noise predictor eps_phi, confidences and reverse sampling."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class _MishFunction(torch.autograd.Function):
+    """mish(x) = x tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1): 5 memory passes instead of torch's slow CPU kernel."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        u = torch.exp(x).add_(1.0).square_().add_(1.0)
+        ctx.save_for_backward(x, u)
+        return torch.addcdiv(x, x, u, value=-2.0)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        x, u = ctx.saved_tensors
+        t = torch.reciprocal(u).mul_(-2.0).add_(1.0)  # tanh(softplus(x))
+        return grad * (1.0 - t * t).mul_(torch.sigmoid(x)).mul_(x).add_(t)
+
+
+class Mish(nn.Module):
+    """Numerically equivalent to nn.Mish (inf-safe), ~8x faster forward on CPU."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _MishFunction.apply(x)
+        u = torch.exp(x).add_(1.0).square_().add_(1.0)
+        return torch.addcdiv(x, x, u, value=-2.0)
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """Transformer-style sinusoidal embedding of the integer diffusion step t."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        half = dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / max(half - 1, 1))
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, t: Tensor) -> Tensor:
+        angles = t.float()[:, None] * self.freqs[None, :]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class NoisePredictor(nn.Module):
+    """eps_phi(x_t, t): the reference's time-embedded Mish MLP (not a UNet)."""
+
+    def __init__(self, x_dim: int, hidden_dim: int = 256, num_layers: int = 3, time_dim: int = 16):
+        super().__init__()
+        self.time_mlp = nn.Sequential(
+            SinusoidalTimeEmbedding(time_dim),
+            nn.Linear(time_dim, 2 * time_dim),
+            Mish(),
+            nn.Linear(2 * time_dim, time_dim),
+        )
+        layers: list[nn.Module] = []
+        in_dim = x_dim + time_dim
+        for _ in range(num_layers):
+            layers += [nn.Linear(in_dim, hidden_dim), Mish()]
+            in_dim = hidden_dim
+        layers.append(nn.Linear(hidden_dim, x_dim))
+        self.mid = nn.Sequential(*layers)
+
+    def forward(self, x_t: Tensor, t: Tensor) -> Tensor:
+        return self.mid(torch.cat([x_t, self.time_mlp(t)], dim=-1))
+
+
+class GaussianDiffusion(nn.Module):
+    """Linear-beta DDPM over T steps (t = 0 .. T-1 index beta_1 .. beta_T)."""
+
+    def __init__(
+        self,
+        x_dim: int,
+        action_slice: slice,
+        steps: int = 10,
+        beta_start: float = 1e-4,
+        beta_end: float = 2e-2,
+        hidden_dim: int = 256,
+        num_layers: int = 3,
+        time_dim: int = 16,
+    ):
+        super().__init__()
+        self.x_dim = x_dim
+        self.steps = steps
+        self.action_slice = action_slice
+        self.eps_model = NoisePredictor(x_dim, hidden_dim, num_layers, time_dim)
+        betas = torch.linspace(beta_start, beta_end, steps, dtype=torch.float64)
+        alphas = 1.0 - betas
+        alpha_bar = torch.cumprod(alphas, dim=0)
+        alpha_bar_prev = torch.cat([torch.ones(1, dtype=torch.float64), alpha_bar[:-1]])
+        schedule = {
+            "betas": betas,
+            "sqrt_alpha_bar": alpha_bar.sqrt(),
+            "sqrt_one_minus_alpha_bar": (1.0 - alpha_bar).sqrt(),
+            # posterior q(x_{t-1} | x_t, x_0) mean = c0 * x_0 + ct * x_t
+            "posterior_c0": betas * alpha_bar_prev.sqrt() / (1.0 - alpha_bar),
+            "posterior_ct": (1.0 - alpha_bar_prev) * alphas.sqrt() / (1.0 - alpha_bar),
+        }
+        for name, value in schedule.items():
+            self.register_buffer(name, value.float(), persistent=False)
+
+    def q_sample(self, x0: Tensor, t: Tensor, noise: Tensor) -> Tensor:
+        """x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps."""
+        return self.sqrt_alpha_bar[t, None] * x0 + self.sqrt_one_minus_alpha_bar[t, None] * noise
+
+    def train_confidence(self, x0: Tensor) -> Tensor:
+        """Training-time D: one t ~ U{0..T-1} and one eps per sample, D = exp(-mean_j (eps_hat_j - eps_j)^2)."""
+        t = torch.randint(0, self.steps, (x0.shape[0],), device=x0.device)
+        noise = torch.randn_like(x0)
+        eps_hat = self.eps_model(self.q_sample(x0, t, noise), t)
+        return torch.exp(-(eps_hat - noise).pow(2).mean(dim=-1))
+
+    def confidence(self, x0: Tensor) -> Tensor:
+        """D(s,a) = (1/T) sum_t exp(-L(s,a,t)), elementwise over dims, fresh eps per t, one batched pass."""
+        n = x0.shape[0]
+        t = torch.arange(self.steps, device=x0.device).repeat_interleave(n)
+        x0_rep = x0.repeat(self.steps, 1)
+        noise = torch.randn_like(x0_rep)
+        eps_hat = self.eps_model(self.q_sample(x0_rep, t, noise), t)
+        return torch.exp(-(eps_hat - noise).pow(2)).view(self.steps, n, -1).mean(dim=(0, 2))
+
+    def sample(self, n: int, action_low: float = -1.0, action_high: float = 1.0) -> Tensor:
+        """Ancestral reverse diffusion from N(0, I): x_{t-1} = mu(x_t, t) + sigma_t z, sigma_t^2 = beta_t.
+
+        The action dims of each x_0 prediction are clamped to the (normalised) action bounds.
+        """
+        device = self.betas.device
+        x = torch.randn(n, self.x_dim, device=device)
+        for step in reversed(range(self.steps)):
+            t = torch.full((n,), step, device=device, dtype=torch.long)
+            eps_hat = self.eps_model(x, t)
+            x0_hat = (x - self.sqrt_one_minus_alpha_bar[step] * eps_hat) / self.sqrt_alpha_bar[step]
+            x0_hat[:, self.action_slice] = x0_hat[:, self.action_slice].clamp(action_low, action_high)
+            x = self.posterior_c0[step] * x0_hat + self.posterior_ct[step] * x
+            if step > 0:
+                x = x + self.betas[step].sqrt() * torch.randn_like(x)
+        return x

@@ -1,0 +1,363 @@
+"""SD2AILPolicy: wires SAC, the discriminator, pseudo-expert synthesis and PEDR; forward() is one SD2AIL update."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor
+
+from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
+from lerobot_sd2ail.discriminator import discriminator_loss, gradient_penalty, make_discriminator, surrogate_reward
+from lerobot_sd2ail.online import (
+    STATE_DIR,
+    Collector,
+    SignalCheckpointer,
+    TrainContext,
+    find_train_context,
+    load_state,
+    resolve_task,
+    save_state,
+)
+from lerobot_sd2ail.pedr import ExpertReplay, PrioritizedBuffer
+from lerobot_sd2ail.pseudo_experts import synthesize
+from lerobot_sd2ail.replay import AgentReplay
+from lerobot_sd2ail.sac import SAC
+
+
+@dataclass
+class OnlineRun:
+    """Everything an online run owns besides the weights: buffers, the env and counters (all resumable)."""
+
+    experts: ExpertReplay
+    replay: AgentReplay | None
+    pseudo: PrioritizedBuffer | None
+    collector: Collector | None
+    signals: SignalCheckpointer | None
+    rng_state: Tensor  # the policy's own torch RNG stream (lerobot's dataloader draws from the global one)
+    updates: int = 0
+    tau_conf: float = 1.0
+    admitted: int = 0
+    last_expert_batch: Tensor | None = None
+    did_update: bool = False
+    metrics: dict[str, float] = field(default_factory=dict)
+    log_clock: tuple[float, int] = (0.0, 0)
+
+    def state_dict(self) -> tuple[dict[str, Tensor], dict]:
+        tensors, scalars = self.experts.state_dict()
+        for part in (self.replay, self.collector):
+            if part is not None:
+                t, s = part.state_dict()
+                tensors.update(t)
+                scalars.update(s)
+        if self.pseudo is not None:
+            t, s = self.pseudo.state_dict("pseudo")
+            tensors.update(t)
+            scalars.update(s)
+        scalars.update({"updates": self.updates, "tau_conf": self.tau_conf, "admitted": self.admitted})
+        tensors["rng_state"] = self.rng_state.clone()
+        return tensors, scalars
+
+    def load_state_dict(self, tensors: dict[str, Tensor], scalars: dict) -> None:
+        self.experts.load_state_dict(tensors, scalars)
+        for part in (self.replay, self.collector):
+            if part is not None:
+                part.load_state_dict(tensors, scalars)
+        if self.pseudo is not None:
+            self.pseudo.load_state_dict("pseudo", tensors, scalars)
+        self.updates, self.tau_conf = int(scalars["updates"]), float(scalars["tau_conf"])
+        self.admitted = int(scalars["admitted"])
+        self.rng_state = tensors["rng_state"].clone()
+
+    @contextmanager
+    def own_rng(self) -> Iterator[None]:
+        """Run a block on this run's RNG stream, leaving the global torch RNG untouched."""
+        outer = torch.get_rng_state()
+        torch.set_rng_state(self.rng_state)
+        try:
+            yield
+        finally:
+            self.rng_state = torch.get_rng_state()
+            torch.set_rng_state(outer)
+
+
+class SD2AILPolicy(PreTrainedPolicy):
+    """SD2AIL (Li et al., 2025): adversarial imitation with a diffusion discriminator, pseudo-experts and PEDR."""
+
+    config_class = SD2AILConfig
+    name = "sd2ail"
+
+    def __init__(self, config: SD2AILConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self._context: TrainContext | None = find_train_context()
+        self._dataset_meta = dataset_meta
+        if dataset_meta is not None:
+            resolve_task(config, self._context, dataset_meta)
+        obs_dim, action_dim = config.obs_dim, config.action_dim
+        low = torch.tensor(config.action_low or [-1.0] * action_dim, dtype=torch.float32)
+        high = torch.tensor(config.action_high or [1.0] * action_dim, dtype=torch.float32)
+        mean, std = torch.zeros(obs_dim), torch.ones(obs_dim)
+        if dataset_stats is not None and OBS_STATE in dataset_stats:
+            mean = torch.as_tensor(np.asarray(dataset_stats[OBS_STATE]["mean"]), dtype=torch.float32).reshape(obs_dim)
+            std = torch.as_tensor(np.asarray(dataset_stats[OBS_STATE]["std"]), dtype=torch.float32).reshape(obs_dim)
+        self.register_buffer("obs_mean", mean)
+        self.register_buffer("obs_std", std.clamp(min=config.obs_std_floor))
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        self.sac = SAC(obs_dim, action_dim, config)
+        self.discriminator = None
+        if config.uses_discriminator:
+            self.discriminator = make_discriminator(
+                config.discriminator_type,
+                obs_dim,
+                action_dim,
+                steps=config.diffusion_steps,
+                beta_start=config.beta_start,
+                beta_end=config.beta_end,
+                hidden_dim=config.disc_hidden_dim,
+                num_layers=config.disc_num_layers,
+                time_dim=config.time_embed_dim,
+            )
+        self._run: OnlineRun | None = None
+
+    # ---------------------------------------------------------------- inference
+    def normalize_obs(self, obs: Tensor) -> Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def to_env_action(self, action: Tensor) -> Tensor:
+        """[-1, 1] -> the env's action bounds."""
+        return self.action_low + (action + 1.0) * 0.5 * (self.action_high - self.action_low)
+
+    def from_env_action(self, action: Tensor) -> Tensor:
+        """The env's action bounds -> [-1, 1]."""
+        return (2.0 * (action - self.action_low) / (self.action_high - self.action_low) - 1.0).clamp(-1.0, 1.0)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Deterministic tanh(mean) action in the env's bounds (evaluation)."""
+        return self.to_env_action(self.sac.actor.deterministic(self.normalize_obs(batch[OBS_STATE])))
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        return self.select_action(batch)[:, None]
+
+    @torch.no_grad()
+    def confidence(self, obs: Tensor, env_action: Tensor) -> Tensor:
+        """All-T discriminator confidence D(s, a) of raw observations and env-scale actions."""
+        if self.discriminator is None:
+            raise ValueError("this policy has no discriminator (reward_source='env' or behavior_cloning)")
+        return self.discriminator.confidence(torch.cat([self.normalize_obs(obs), self.from_env_action(env_action)], -1))
+
+    def reset(self) -> None:
+        """Stateless between env steps."""
+
+    def get_optim_params(self) -> list[dict]:
+        """One param group per part, each with its own lr and betas (lerobot-train builds a single Adam)."""
+        cfg = self.config
+        groups = [
+            {"params": list(self.sac.critic.parameters()), "lr": cfg.critic_lr, "betas": cfg.sac_betas},
+            {"params": list(self.sac.actor.parameters()), "lr": cfg.actor_lr, "betas": cfg.sac_betas},
+            {"params": [self.sac.log_alpha], "lr": cfg.temperature_lr, "betas": cfg.sac_betas},
+        ]
+        if self.discriminator is not None:
+            groups.insert(0, {"params": list(self.discriminator.parameters()), "lr": cfg.disc_lr, "betas": cfg.disc_betas})
+        return groups
+
+    # ---------------------------------------------------------------- training
+    def forward(self, batch: dict[str, Tensor] | None = None) -> tuple[Tensor, dict]:
+        """One SD2AIL update on batches from the in-memory buffers (lerobot-train's batch is not used)."""
+        run = self._run or self._start()
+        if run.signals is not None:
+            run.signals.checkpoint_if_requested(self)
+        with run.own_rng():
+            return self._update_losses(run)
+
+    def _update_losses(self, run: OnlineRun) -> tuple[Tensor, dict]:
+        cfg = self.config
+        run.did_update = False
+        if cfg.behavior_cloning:
+            _, x_e, _ = run.experts.sample(cfg.agent_batch_size, eta=0.0)
+            loss = -self.sac.actor.log_prob(x_e[:, : cfg.obs_dim], x_e[:, cfg.obs_dim :]).mean()  # max log pi(a_E|s_E)
+            run.updates += 1
+            return loss, self._log(run, {"loss_bc": loss.item()})
+        self._collect(run)
+        if run.collector.env_steps < cfg.warmup_steps or len(run.replay) < 2:
+            zero = torch.zeros((), device=self.obs_mean.device, requires_grad=True)
+            return zero, self._log(run, {})
+        agent = run.replay.sample(cfg.agent_batch_size)
+        obs, next_obs = self.normalize_obs(agent["obs"]), self.normalize_obs(agent["next_obs"])
+        action = agent["action"]
+        metrics: dict[str, float] = {}
+        total = torch.zeros((), device=obs.device)
+        x_agent = torch.cat([obs, action], dim=-1)
+        if self.discriminator is not None and run.updates % cfg.disc_updates_every == 0:
+            loss_d = self._discriminator_loss(run, x_agent, metrics)
+            total = total + loss_d
+        if cfg.reward_source == "env":
+            reward = agent["env_reward"]
+        else:
+            with torch.no_grad():
+                d_agent = self.discriminator.confidence(x_agent)
+                reward = cfg.reward_scale * surrogate_reward(d_agent, cfg.reward_eps)  # R = -log(1 - D)
+            metrics["reward_mean"] = reward.mean().item()
+        loss_q = self.sac.critic_loss(obs, action, reward, next_obs, agent["terminated"])
+        loss_pi, loss_alpha, log_pi = self.sac.actor_and_temperature_loss(obs)
+        total = total + loss_q + loss_pi + loss_alpha
+        run.updates += 1
+        run.did_update = True
+        metrics.update(
+            loss_critic=loss_q.item(),
+            loss_actor=loss_pi.item(),
+            loss_temperature=loss_alpha.item(),
+            alpha=self.sac.alpha.item(),
+            entropy=-log_pi.mean().item(),
+        )
+        return total, self._log(run, metrics)
+
+    def _discriminator_loss(self, run: OnlineRun, x_agent: Tensor, metrics: dict[str, float]) -> Tensor:
+        """Weighted BCE on real and pseudo experts (PEDR weights), BCE on agent samples; refresh priorities."""
+        cfg = self.config
+        eta = self.eta()
+        idx_e, x_e, w_e = run.experts.sample(cfg.expert_batch_size, eta)
+        parts, use_pseudo = [x_e, x_agent], run.pseudo is not None and len(run.pseudo) > 0
+        if use_pseudo:
+            idx_p, x_p, w_p = run.pseudo.sample(cfg.pseudo_batch_size, eta)
+            parts.append(x_p)
+        d = self.discriminator.train_confidence(torch.cat(parts))
+        n_e, n_a = x_e.shape[0], x_agent.shape[0]
+        d_e, d_a = d[:n_e], d[n_e : n_e + n_a]
+        d_p = d[n_e + n_a :] if use_pseudo else None
+        loss, terms = discriminator_loss(d_e, w_e, d_a, d_p, w_p if use_pseudo else None, cfg.reward_eps)
+        if cfg.gradient_penalty_weight > 0:
+            gp = gradient_penalty(self.discriminator, x_e, x_agent)
+            loss = loss + cfg.gradient_penalty_weight * gp
+            metrics["loss_gp"] = gp.item()
+        run.experts.update_priorities(idx_e, d_e)
+        if use_pseudo:
+            run.pseudo.update_priorities(idx_p, d_p)
+            metrics["d_pseudo"] = d_p.mean().item()
+        run.last_expert_batch = x_e.detach()
+        metrics.update({k: v.item() for k, v in terms.items()}, d_real=d_e.mean().item(), d_agent=d_a.mean().item())
+        metrics.update(loss_discriminator=loss.item(), eta=eta)
+        return loss
+
+    def update(self) -> None:
+        """After lerobot-train's optimizer step: Polyak targets, then pseudo-experts from the updated model."""
+        run = self._run
+        if run is None or not run.did_update:
+            return
+        self.sac.update_target()
+        if self.config.uses_pseudo_experts and run.last_expert_batch is not None:
+            with run.own_rng():
+                syn = synthesize(
+                    self.discriminator, self.config.num_generated_per_update, run.last_expert_batch, run.tau_conf
+                )
+            run.tau_conf = syn.tau_conf
+            admitted = syn.pseudo_experts
+            run.pseudo.add(admitted)
+            run.admitted = int(admitted.shape[0])
+            run.last_expert_batch = None
+
+    def eta(self) -> float:
+        """PEDR importance exponent, annealed linearly from eta_start to eta_end over the run."""
+        cfg = self.config
+        horizon = cfg.eta_anneal_steps or (self._context.steps if self._context else None) or 1_000_000
+        frac = min(1.0, self._run.updates / max(horizon, 1)) if self._run else 0.0
+        return cfg.eta_start + (cfg.eta_end - cfg.eta_start) * frac
+
+    @torch.no_grad()
+    def _collect(self, run: OnlineRun) -> None:
+        cfg = self.config
+        for _ in range(cfg.env_steps_per_update):
+            if run.collector.env_steps < cfg.warmup_steps:
+                action = torch.rand(cfg.action_dim) * 2.0 - 1.0
+            else:
+                obs = torch.as_tensor(run.collector.obs, dtype=torch.float32, device=self.obs_mean.device)
+                action = self.sac.actor.sample(self.normalize_obs(obs)[None])[0][0]
+            run.collector.step(action.cpu().numpy(), run.replay)
+
+    def _start(self) -> OnlineRun:
+        """Build buffers and the env at the first update (after lerobot-train restored RNG state on resume)."""
+        from lerobot_sd2ail.datasets import load_expert_arrays
+
+        cfg, ctx, meta = self.config, self._context, self._dataset_meta
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        if meta is None:
+            raise ValueError("sd2ail training needs the expert dataset's metadata (make_policy(..., ds_meta=...))")
+        episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
+        arrays = load_expert_arrays(meta.repo_id, meta.root, episodes, cfg.env_task, cfg.env_task_kwargs)
+        obs = self.normalize_obs(torch.from_numpy(arrays.observations).to(self.obs_mean))
+        act = self.from_env_action(torch.from_numpy(arrays.actions).to(self.obs_mean))
+        x = torch.cat([obs, act], dim=-1).cpu()
+        trajectories = [x[start:end] for start, end in arrays.episode_bounds]
+        experts = ExpertReplay(trajectories, cfg.zeta, cfg.priority_eps, cfg.use_pedr and not cfg.behavior_cloning)
+        online = not cfg.behavior_cloning
+        replay = AgentReplay(cfg.replay_capacity, cfg.obs_dim, cfg.action_dim) if online else None
+        pseudo = None
+        if cfg.uses_pseudo_experts:
+            pseudo = PrioritizedBuffer(cfg.pseudo_buffer_capacity, x.shape[1], cfg.zeta, cfg.priority_eps, cfg.use_pedr)
+        collector = None
+        if online:
+            collector = Collector(cfg.env_task, cfg.env_task_kwargs, ctx.seed if ctx else None, cfg.ignore_terminations)
+        signals = SignalCheckpointer(ctx) if ctx is not None else None
+        seed = ctx.seed if ctx is not None and ctx.seed is not None else 0
+        rng_state = torch.Generator().manual_seed(seed).get_state()
+        self._run = OnlineRun(experts, replay, pseudo, collector, signals, rng_state, tau_conf=cfg.tau_init)
+        self._run.log_clock = (time.perf_counter(), 0)
+        logging.info(
+            "sd2ail: %d expert trajectories (%d frames) of %s; variant: %s",
+            len(trajectories), x.shape[0], cfg.env_task, self.variant_name(),
+        )
+        if ctx is not None and ctx.resume_dir is not None:
+            self._run.load_state_dict(*load_state(ctx.resume_dir / STATE_DIR))
+            logging.info("sd2ail: resumed buffers and env state from %s", ctx.resume_dir / STATE_DIR)
+        return self._run
+
+    def variant_name(self) -> str:
+        """The paper row this configuration implements."""
+        cfg = self.config
+        if cfg.behavior_cloning:
+            return "BC"
+        if cfg.reward_source == "env":
+            return "SAC (env reward)"
+        if cfg.discriminator_type == "mlp":
+            return "GAIL (MLP discriminator)"
+        return {(True, True): "SD2AIL", (False, False): "DiffAIL", (True, False): "pseudo-only", (False, True): "PEDR-only"}[
+            (cfg.use_pseudo_experts, cfg.use_pedr)
+        ]
+
+    def _log(self, run: OnlineRun, metrics: dict[str, float]) -> dict[str, float]:
+        """Add run counters to the step's metrics; print a console line every `log_freq` updates."""
+        if run.collector is not None:
+            metrics.update(
+                env_steps=run.collector.env_steps,
+                episodes=run.collector.episodes,
+                train_episode_return=run.collector.last_return,
+            )
+        if run.pseudo is not None:
+            metrics.update(tau=run.tau_conf, pseudo_buffer=len(run.pseudo), pseudo_admitted=run.admitted)
+            metrics["pseudo_admission_rate"] = run.admitted / self.config.num_generated_per_update
+        freq = self.config.log_freq
+        if freq and run.updates and run.updates % freq == 0 and run.did_update | self.config.behavior_cloning:
+            now, steps = time.perf_counter(), metrics.get("env_steps", run.updates)
+            rate = (steps - run.log_clock[1]) / max(now - run.log_clock[0], 1e-9)
+            run.log_clock = (now, steps)
+            metrics["env_steps_per_s"] = rate
+            logging.info("sd2ail %s", " ".join(f"{k}={v:.4g}" for k, v in sorted(metrics.items())))
+        return metrics
+
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """Weights and config; inside a lerobot-train checkpoint also the buffers and env state (not uploaded)."""
+        super()._save_pretrained(save_directory)
+        if self._run is not None and Path(save_directory).name == "pretrained_model":
+            save_state(Path(save_directory).parent / STATE_DIR, *self._run.state_dict())

@@ -1,0 +1,259 @@
+"""Online collection inside lerobot-train: the run's context, the env collector, and exact-resume state on disk."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from lerobot_sd2ail.envs import make_task_env, task_spec
+
+STATE_DIR = "sd2ail_state"  # beside pretrained_model/ and training_state/; never pushed to the Hub
+STATE_TENSORS = "buffers.safetensors"
+STATE_SCALARS = "state.json"
+
+
+@dataclass
+class TrainContext:
+    """What the policy needs from the lerobot-train run it lives in."""
+
+    steps: int
+    seed: int | None
+    episodes: list[int] | None
+    env_type: str | None
+    env_task: str | None
+    env_task_kwargs: dict
+    resume_dir: Path | None
+    batch_size: int
+    num_workers: int
+    train_cfg: Any  # lerobot TrainPipelineConfig (used for the signal-time checkpoint)
+
+
+def find_train_context() -> TrainContext | None:
+    """The TrainPipelineConfig of the lerobot-train call that is building this policy, if any.
+
+    lerobot-train passes the policy only its own config and the dataset's metadata (all episodes); the user's
+    `--dataset.episodes`, `--env.task`, `--steps`, `--seed` and `--resume` live in the caller's frame.
+    """
+    from lerobot.configs.train import TrainPipelineConfig
+
+    frame = sys._getframe(1)
+    while frame is not None:
+        cfg = frame.f_locals.get("cfg")
+        if isinstance(cfg, TrainPipelineConfig):
+            env = cfg.env
+            return TrainContext(
+                steps=cfg.steps,
+                seed=cfg.seed,
+                episodes=list(cfg.dataset.episodes) if cfg.dataset.episodes is not None else None,
+                env_type=env.type if env is not None else None,
+                env_task=env.task if env is not None else None,
+                env_task_kwargs=dict(getattr(env, "task_kwargs", {}) or {}),
+                resume_dir=Path(cfg.checkpoint_path) if cfg.resume and cfg.checkpoint_path else None,
+                batch_size=cfg.batch_size,
+                num_workers=cfg.num_workers,
+                train_cfg=cfg,
+            )
+        frame = frame.f_back
+    return None
+
+
+def dataset_task(meta) -> tuple[str | None, dict]:
+    """(task id, task kwargs) recorded in an expert dataset: meta/sd2ail.json, else its single task string."""
+    from lerobot_sd2ail.datasets import read_sd2ail_metadata
+
+    recorded = read_sd2ail_metadata(meta.root) or {}
+    if recorded.get("task"):
+        return recorded["task"], dict(recorded.get("task_kwargs") or {})
+    tasks = list(meta.tasks.index) if meta.tasks is not None else []
+    return (tasks[0], {}) if len(tasks) == 1 else (None, {})
+
+
+def resolve_task(config, context: TrainContext | None, meta) -> None:
+    """Fill config.env_task / env_task_kwargs / action bounds and check that the dataset fits the env.
+
+    Order: --policy.env_task, then --env.task (with --env.type=mujoco), then the task recorded in the dataset.
+    """
+    env_task = context.env_task if context is not None and context.env_type == "mujoco" else None
+    env_kwargs = context.env_task_kwargs if env_task else {}
+    data_task, data_kwargs = dataset_task(meta)
+    if config.env_task and env_task and config.env_task != env_task:
+        raise ValueError(f"--policy.env_task={config.env_task} contradicts --env.task={env_task}")
+    task = config.env_task or env_task or data_task
+    if task is None:
+        raise ValueError(
+            f"sd2ail cannot tell which env dataset '{meta.repo_id}' comes from: pass --env.type=mujoco "
+            "--env.task=<Gymnasium id> (or --policy.env_task=<id>), or record it with `lerobot-sd2ail record`"
+        )
+    task_spec(task)
+    kwargs = dict(config.env_task_kwargs or (env_kwargs if task == env_task else data_kwargs))
+    env = make_task_env(task, kwargs)
+    try:
+        obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+        low, high = env.action_space.low.tolist(), env.action_space.high.tolist()
+    finally:
+        env.close()
+    for name, have, want in (("observation.state", config.obs_dim, obs_dim), ("action", config.action_dim, act_dim)):
+        if have != want:
+            raise ValueError(f"dataset '{meta.repo_id}' has {name} dim {have} but {task} expects dim {want}")
+    config.env_task, config.env_task_kwargs = task, kwargs
+    config.action_low, config.action_high = low, high
+    if context is None or config.behavior_cloning:
+        return
+    if context.steps * config.env_steps_per_update <= config.warmup_steps:
+        raise ValueError(
+            f"--steps={context.steps} gives {context.steps * config.env_steps_per_update} env steps, not more than "
+            f"the {config.warmup_steps} random warm-up steps: no update would happen (lower --policy.warmup_steps)"
+        )
+    if context.batch_size > 1 or context.num_workers > 0:
+        logging.warning(
+            "sd2ail samples expert and agent batches from in-memory buffers; lerobot-train's dataloader batch is "
+            "unused and costs ~0.75 ms per frame: pass --batch_size=1 --num_workers=0 (the presets do)"
+        )
+
+
+class Collector:
+    """Steps one Gymnasium env of the task; keeps raw observations and episode statistics."""
+
+    def __init__(self, task: str, task_kwargs: dict, seed: int | None, ignore_terminations: bool):
+        self.env = make_task_env(task, task_kwargs)
+        self.ignore_terminations = ignore_terminations
+        self.low = self.env.action_space.low.astype(np.float64)
+        self.high = self.env.action_space.high.astype(np.float64)
+        self.obs, _ = self.env.reset(seed=seed)
+        self.env_steps = 0
+        self.episodes = 0
+        self.episode_return = 0.0
+        self.episode_length = 0
+        self.last_return = float("nan")
+        self.last_length = 0
+
+    def step(self, action: np.ndarray, replay) -> None:
+        """Apply `action` in [-1, 1] (scaled to the env's bounds) and store the transition."""
+        env_action = self.low + (action.astype(np.float64) + 1.0) * 0.5 * (self.high - self.low)
+        next_obs, reward, terminated, truncated, _ = self.env.step(env_action)
+        bootstrap_stop = bool(terminated) and not self.ignore_terminations
+        replay.add(self.obs, action, float(reward), next_obs, bootstrap_stop)
+        self.env_steps += 1
+        self.episode_return += float(reward)
+        self.episode_length += 1
+        if bootstrap_stop or truncated:
+            self.episodes += 1
+            self.last_return, self.last_length = self.episode_return, self.episode_length
+            self.episode_return, self.episode_length = 0.0, 0
+            next_obs, _ = self.env.reset()
+        self.obs = next_obs
+
+    def state_dict(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """Full MuJoCo integration state, env RNG and episode counters: the env continues bit-exactly."""
+        base = self.env.unwrapped
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(base.model, spec))
+        mujoco.mj_getState(base.model, base.data, physics, spec)
+        time_limit = self.env.spec.max_episode_steps is not None
+        scalars = {
+            "env.rng": base.np_random.bit_generator.state,
+            "env.elapsed": self._time_limit()._elapsed_steps if time_limit else 0,
+            "env.steps": self.env_steps,
+            "env.episodes": self.episodes,
+            "env.episode_return": self.episode_return,
+            "env.episode_length": self.episode_length,
+            "env.last_return": self.last_return,
+            "env.last_length": self.last_length,
+        }
+        tensors = {"env.physics": torch.from_numpy(physics), "env.obs": torch.from_numpy(np.asarray(self.obs))}
+        return tensors, scalars
+
+    def load_state_dict(self, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
+        base = self.env.unwrapped
+        mujoco.mj_setState(base.model, base.data, tensors["env.physics"].numpy(), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(base.model, base.data)
+        base.np_random.bit_generator.state = scalars["env.rng"]
+        if self.env.spec.max_episode_steps is not None:
+            self._time_limit()._elapsed_steps = int(scalars["env.elapsed"])
+        self.obs = tensors["env.obs"].numpy().copy()
+        self.env_steps = int(scalars["env.steps"])
+        self.episodes = int(scalars["env.episodes"])
+        self.episode_return = float(scalars["env.episode_return"])
+        self.episode_length = int(scalars["env.episode_length"])
+        self.last_return = float(scalars["env.last_return"])
+        self.last_length = int(scalars["env.last_length"])
+
+    def _time_limit(self):
+        env = self.env
+        while not isinstance(env, gym.wrappers.TimeLimit):
+            env = env.env
+        return env
+
+
+def save_state(directory: Path, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
+    """Write buffers (safetensors) and counters (JSON) atomically enough: tensors first, then the JSON."""
+    directory.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(directory / STATE_TENSORS))
+    (directory / STATE_SCALARS).write_text(json.dumps(scalars))
+
+
+def load_state(directory: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """Read what `save_state` wrote; a clear error if it is missing or corrupted."""
+    tensor_file, scalar_file = directory / STATE_TENSORS, directory / STATE_SCALARS
+    if not tensor_file.is_file() or not scalar_file.is_file():
+        raise FileNotFoundError(
+            f"cannot resume exactly: {directory} lacks {STATE_TENSORS}/{STATE_SCALARS} (buffers and env state)"
+        )
+    try:
+        return load_file(str(tensor_file)), json.loads(scalar_file.read_text())
+    except Exception as e:  # safetensors raises its own error types
+        raise ValueError(f"corrupted SD2AIL training state in {directory}: {e}") from e
+
+
+class SignalCheckpointer:
+    """On SIGINT/SIGTERM, finish the current update, write a full lerobot-train checkpoint, then exit."""
+
+    def __init__(self, context: TrainContext):
+        import signal
+
+        self.context = context
+        self.requested: int | None = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._request)
+
+    def _request(self, signum: int, _frame) -> None:
+        self.requested = signum
+
+    def checkpoint_if_requested(self, policy: torch.nn.Module) -> None:
+        """Called at the start of an update, when the previous one is complete."""
+        if self.requested is None:
+            return
+        from lerobot.utils.train_utils import get_step_checkpoint_dir, save_checkpoint, update_last_checkpoint
+
+        frame: Any = sys._getframe(1)
+        while frame is not None and not {"optimizer", "preprocessor", "step"} <= frame.f_locals.keys():
+            frame = frame.f_back
+        if frame is None:
+            raise KeyboardInterrupt
+        loc = frame.f_locals
+        cfg = self.context.train_cfg
+        checkpoint_dir = get_step_checkpoint_dir(cfg.output_dir, cfg.steps, loc["step"])
+        logging.warning("signal %s: writing checkpoint %s before exiting", self.requested, checkpoint_dir)
+        save_checkpoint(
+            checkpoint_dir=checkpoint_dir,
+            step=loc["step"],
+            cfg=cfg,
+            policy=policy,
+            optimizer=loc["optimizer"],
+            scheduler=loc.get("lr_scheduler"),
+            preprocessor=loc["preprocessor"],
+            postprocessor=loc["postprocessor"],
+        )
+        update_last_checkpoint(checkpoint_dir)
+        raise SystemExit(128 + self.requested)
+

@@ -1,0 +1,181 @@
+"""Prioritized expert demonstration replay (PEDR): proportional sum-tree buffers for real and pseudo experts."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class SumTree:
+    """Complete binary trees of sums and minima over `capacity` leaves; batched O(B log N) update and search."""
+
+    def __init__(self, capacity: int):
+        self.size = 2
+        while self.size < capacity:
+            self.size *= 2
+        self.sums = torch.zeros(2 * self.size, dtype=torch.float64)
+        self.mins = torch.full((2 * self.size,), float("inf"), dtype=torch.float64)
+
+    @property
+    def total(self) -> float:
+        return float(self.sums[1])
+
+    @property
+    def min(self) -> float:
+        return float(self.mins[1])
+
+    def leaves(self, idx: Tensor) -> Tensor:
+        return self.sums[idx + self.size]
+
+    def update(self, idx: Tensor, values: Tensor) -> None:
+        """Set leaves `idx` to `values` (last write wins for repeated indices) and refresh their ancestors."""
+        nodes = idx.long() + self.size
+        self.sums[nodes] = values.double()
+        self.mins[nodes] = values.double()
+        nodes = torch.unique(nodes // 2)
+        while nodes[0] >= 1:
+            self.sums[nodes] = self.sums[2 * nodes] + self.sums[2 * nodes + 1]
+            self.mins[nodes] = torch.minimum(self.mins[2 * nodes], self.mins[2 * nodes + 1])
+            if nodes[0] == 1:
+                break
+            nodes = torch.unique(nodes // 2)
+
+    def find(self, mass: Tensor) -> Tensor:
+        """Leaf index i with prefix_sum(i) <= mass < prefix_sum(i + 1), for each entry of `mass`."""
+        nodes = torch.ones_like(mass, dtype=torch.long)
+        mass = mass.double().clone()
+        while True:
+            if nodes[0] >= self.size:
+                return nodes - self.size
+            left = 2 * nodes
+            left_sum = self.sums[left]
+            go_right = mass >= left_sum
+            mass = torch.where(go_right, mass - left_sum, mass)
+            nodes = torch.where(go_right, left + 1, left)
+
+
+class PrioritizedBuffer:
+    """FIFO buffer of fixed-dim samples with PEDR sampling.
+
+    Priority p_i = min(|1 - D_i| + eps, 1); P(i) = p_i^zeta / sum_k p_k^zeta; w_i = (N P(i))^-eta / max_j w_j.
+    New samples get the current max priority. `prioritized=False` gives uniform sampling and unit weights.
+    """
+
+    def __init__(self, capacity: int, dim: int, zeta: float, priority_eps: float, prioritized: bool = True):
+        self.capacity = capacity
+        self.data = torch.zeros(capacity, dim)
+        self.zeta = zeta
+        self.priority_eps = priority_eps
+        self.prioritized = prioritized
+        self.tree = SumTree(capacity)
+        self.max_priority = 1.0
+        self.count = 0  # filled slots
+        self.pos = 0  # next FIFO slot
+
+    def __len__(self) -> int:
+        return self.count
+
+    def add(self, x: Tensor) -> None:
+        """Append rows of `x`, overwriting the oldest when full."""
+        x = x[-self.capacity :]
+        n = x.shape[0]
+        if n == 0:
+            return
+        idx = (self.pos + torch.arange(n)) % self.capacity
+        self.data[idx] = x.detach().to(self.data)
+        self.tree.update(idx, torch.full((n,), self.max_priority**self.zeta))
+        self.pos = int((self.pos + n) % self.capacity)
+        self.count = min(self.count + n, self.capacity)
+
+    def probabilities(self, idx: Tensor) -> Tensor:
+        """P(i) = p_i^zeta / sum_k p_k^zeta."""
+        return self.tree.leaves(idx) / self.tree.total
+
+    def sample(self, batch_size: int, eta: float) -> tuple[Tensor, Tensor, Tensor]:
+        """(indices, samples, importance weights) by stratified proportional sampling."""
+        if self.count == 0:
+            raise RuntimeError("cannot sample from an empty buffer")
+        if not self.prioritized:
+            idx = torch.randint(0, self.count, (batch_size,))
+            return idx, self.data[idx], torch.ones(batch_size)
+        total = self.tree.total
+        mass = (torch.arange(batch_size, dtype=torch.float64) + torch.rand(batch_size, dtype=torch.float64))
+        idx = self.tree.find(mass * (total / batch_size)).clamp_(max=self.count - 1)
+        return idx, self.data[idx], self.importance_weights(idx, eta)
+
+    def importance_weights(self, idx: Tensor, eta: float) -> Tensor:
+        """w_i = (N P(i))^-eta normalised by the largest weight in the buffer, (N P_min)^-eta."""
+        n = self.count
+        w = (n * self.probabilities(idx)).pow(-eta)
+        w_max = (n * self.tree.min / self.tree.total) ** -eta
+        return (w / w_max).float()
+
+    def update_priorities(self, idx: Tensor, confidence: Tensor) -> None:
+        """p_i = min(|1 - D_i| + eps, 1), stored as p_i^zeta."""
+        if not self.prioritized:
+            return
+        p = ((1.0 - confidence.detach().double()).abs() + self.priority_eps).clamp(max=1.0)
+        self.max_priority = max(self.max_priority, float(p.max()))
+        self.tree.update(idx, p.pow(self.zeta))
+
+    def state_dict(self, prefix: str) -> tuple[dict[str, Tensor], dict[str, float | int]]:
+        """Tensors (data and priority leaves of the filled part) and scalars needed to resume exactly."""
+        tensors = {
+            f"{prefix}.data": self.data[: self.count].clone(),
+            f"{prefix}.priority": self.tree.leaves(torch.arange(self.count)).clone(),
+        }
+        scalars = {f"{prefix}.count": self.count, f"{prefix}.pos": self.pos, f"{prefix}.max_priority": self.max_priority}
+        return tensors, scalars
+
+    def load_state_dict(self, prefix: str, tensors: dict[str, Tensor], scalars: dict) -> None:
+        count = int(scalars[f"{prefix}.count"])
+        self.data[:count] = tensors[f"{prefix}.data"]
+        self.tree = SumTree(self.capacity)
+        if count:
+            self.tree.update(torch.arange(count), tensors[f"{prefix}.priority"])
+        self.count, self.pos = count, int(scalars[f"{prefix}.pos"])
+        self.max_priority = float(scalars[f"{prefix}.max_priority"])
+
+
+class ExpertReplay:
+    """One PEDR buffer per real expert trajectory; a batch of k takes k / n_traj samples from each."""
+
+    def __init__(self, trajectories: list[Tensor], zeta: float, priority_eps: float, prioritized: bool):
+        if not trajectories:
+            raise ValueError("no real expert trajectories selected")
+        self.buffers = []
+        for x in trajectories:
+            buf = PrioritizedBuffer(x.shape[0], x.shape[1], zeta, priority_eps, prioritized)
+            buf.add(x)
+            self.buffers.append(buf)
+
+    def sample(self, batch_size: int, eta: float) -> tuple[list[Tensor], Tensor, Tensor]:
+        """(per-buffer indices, samples, weights) with the batch split as evenly as possible over trajectories."""
+        n = len(self.buffers)
+        sizes = [batch_size // n + (1 if i < batch_size % n else 0) for i in range(n)]
+        parts = [buf.sample(size, eta) if size else None for buf, size in zip(self.buffers, sizes, strict=True)]
+        idx = [p[0] if p else torch.zeros(0, dtype=torch.long) for p in parts]
+        x = torch.cat([p[1] for p in parts if p])
+        w = torch.cat([p[2] for p in parts if p])
+        return idx, x, w
+
+    def update_priorities(self, idx: list[Tensor], confidence: Tensor) -> None:
+        start = 0
+        for buf, i in zip(self.buffers, idx, strict=True):
+            if i.numel():
+                buf.update_priorities(i, confidence[start : start + i.numel()])
+            start += i.numel()
+
+    def state_dict(self) -> tuple[dict[str, Tensor], dict]:
+        tensors, scalars = {}, {}
+        for k, buf in enumerate(self.buffers):
+            t, s = buf.state_dict(f"expert{k}")
+            tensors.update(t)
+            scalars.update(s)
+        return tensors, scalars
+
+    def load_state_dict(self, tensors: dict[str, Tensor], scalars: dict) -> None:
+        if f"expert{len(self.buffers) - 1}.count" not in scalars or f"expert{len(self.buffers)}.count" in scalars:
+            raise ValueError("the saved expert buffers do not match the selected expert trajectories")
+        for k, buf in enumerate(self.buffers):
+            buf.load_state_dict(f"expert{k}", tensors, scalars)

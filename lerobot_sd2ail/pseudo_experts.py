@@ -1,0 +1,43 @@
+"""Pseudo-expert synthesis: reverse-diffuse (s, a) samples and admit those the discriminator trusts more than tau."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from lerobot_sd2ail.discriminator import DiffusionDiscriminator
+
+
+@dataclass
+class Synthesis:
+    """All generated samples, their all-T confidences, tau and the admission mask D > tau."""
+
+    samples: Tensor
+    confidence: Tensor
+    tau_conf: float
+
+    @property
+    def admitted(self) -> Tensor:
+        return self.confidence > self.tau_conf
+
+    @property
+    def pseudo_experts(self) -> Tensor:
+        return self.samples[self.admitted]
+
+
+@torch.no_grad()
+def synthesize(
+    disc: DiffusionDiscriminator, num_samples: int, real_experts: Tensor | None, tau_conf: float
+) -> Synthesis:
+    """Generate `num_samples` candidates; tau = mean all-T D of `real_experts` when given, else `tau_conf`.
+
+    The real batch and the candidates share one batched confidence pass.
+    """
+    samples = disc.diffusion.sample(num_samples)
+    if real_experts is None:
+        return Synthesis(samples, disc.confidence(samples), tau_conf)
+    d_all = disc.confidence(torch.cat([real_experts, samples]))
+    n_real = real_experts.shape[0]
+    return Synthesis(samples, d_all[n_real:], float(d_all[:n_real].mean()))

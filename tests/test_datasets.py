@@ -1,0 +1,430 @@
+"""record / convert / validate / load expert LeRobotDatasets, through the real CLI and the real LeRobot API."""
+
+import gc
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.policies.sac.configuration_sac import ActorNetworkConfig, CriticNetworkConfig, SACConfig
+from lerobot.utils.random_utils import set_seed
+
+from lerobot_sd2ail.cli import main
+from lerobot_sd2ail.datasets import (
+    DatasetValidationError,
+    Trajectories,
+    load_expert_arrays,
+    read_sd2ail_metadata,
+    validate_arrays,
+    validate_expert_dataset,
+    write_expert_dataset,
+)
+
+TASK = "Hopper-v5"
+REPO_ID = "test/hopper"
+MAX_STEPS = 80
+POLICY = f"{__name__}:tanh_policy"
+
+
+def tanh_policy(observation: np.ndarray) -> np.ndarray:
+    """Deterministic; with a time limit of 80 it gives Hopper two terminated episodes and one truncated one."""
+    return np.tanh(3.0 * observation[:3])
+
+
+def noisy_policy(observation: np.ndarray, deterministic: bool = False) -> np.ndarray:
+    """tanh_policy plus noise from the global numpy RNG unless deterministic (a stochastic expert's interface)."""
+    noise = 0.0 if deterministic else np.random.normal(0.0, 0.1, 3)
+    return tanh_policy(observation) + noise
+
+
+def four_dim_policy(observation: np.ndarray) -> np.ndarray:
+    return np.zeros(4)
+
+
+def nan_policy(observation: np.ndarray) -> np.ndarray:
+    return np.full(3, np.nan)
+
+
+def replay(policy, episodes: int, seed: int, max_steps: int) -> dict[str, np.ndarray]:
+    """What the recorder sees: episode i reset with seed + i, frames (s_t, a_t, r_t, terminated_t, truncated_t)."""
+    env = gym.make(TASK, max_episode_steps=max_steps)
+    out = {"obs": [], "action": [], "reward": [], "done": [], "truncated": [], "lengths": []}
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        for step in range(1, max_steps + 1):
+            action = np.asarray(policy(obs), dtype=np.float32).reshape(-1)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            for key, value in zip(out, (obs, action, reward, terminated, truncated)):
+                out[key].append(value)
+            obs = next_obs
+            if terminated or truncated:
+                break
+        out["lengths"].append(step)
+    env.close()
+    return {key: np.asarray(value, dtype=np.float32 if key in ("obs", "action", "reward") else None)
+            for key, value in out.items()}
+
+
+def frames(root: Path) -> dict[str, np.ndarray]:
+    """All columns of the dataset at `root`, read through LeRobotDataset."""
+    return LeRobotDataset(REPO_ID, root=root).hf_dataset.with_format("numpy")[:]
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, str]:
+    code = main(argv)
+    return code, capsys.readouterr().err
+
+
+def output_args(root: Path, task: str = TASK) -> list[str]:
+    return ["--task", task, "--repo-id", REPO_ID, "--root", str(root)]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("record") / "hopper"
+    argv = ["record", "--policy", POLICY, "--episodes", "3", "--seed", "0", "--max-steps", str(MAX_STEPS)]
+    assert main(argv + output_args(root)) == 0
+    return root
+
+
+def test_record_round_trip(recorded: Path):
+    expected = replay(tanh_policy, episodes=3, seed=0, max_steps=MAX_STEPS)
+    assert expected["done"].sum() == 2 and expected["truncated"].sum() == 1  # both episode ends are covered
+    dataset = LeRobotDataset(REPO_ID, root=recorded)
+    assert dataset.meta.total_episodes == 3 and dataset.fps == 125
+    assert dataset.meta.tasks.index.tolist() == [TASK] and dataset[0]["task"] == TASK
+    for key, dtype, shape in (("observation.state", "float32", (11,)), ("action", "float32", (3,)),
+                              ("next.reward", "float32", (1,)), ("next.done", "bool", (1,)),
+                              ("next.truncated", "bool", (1,))):
+        assert (dataset.features[key]["dtype"], dataset.features[key]["shape"]) == (dtype, shape)
+    data = frames(recorded)
+    np.testing.assert_array_equal(data["observation.state"], expected["obs"])
+    np.testing.assert_array_equal(data["action"], expected["action"])
+    np.testing.assert_array_equal(data["next.reward"], expected["reward"])
+    np.testing.assert_array_equal(data["next.done"], expected["done"])
+    np.testing.assert_array_equal(data["next.truncated"], expected["truncated"])
+    np.testing.assert_array_equal(np.bincount(data["episode_index"]), expected["lengths"])
+
+    metadata = read_sd2ail_metadata(recorded)
+    sums = [float(data["next.reward"][data["episode_index"] == i].astype(np.float64).sum()) for i in range(3)]
+    assert metadata["episode_returns"] == pytest.approx(sums, rel=1e-12)
+    assert metadata["episode_lengths"] == expected["lengths"].tolist()
+    assert metadata["task"] == TASK and metadata["task_kwargs"] == {} and metadata["seed"] == 0
+    assert metadata["source"] == {"type": "policy", "policy": POLICY, "deterministic": False}
+
+
+def test_load_expert_arrays(recorded: Path):
+    data = frames(recorded)
+    arrays = load_expert_arrays(REPO_ID, recorded)
+    np.testing.assert_array_equal(arrays.observations, data["observation.state"])
+    np.testing.assert_array_equal(arrays.actions, data["action"])
+    assert arrays.observations.dtype == np.float32 and arrays.episode_index.dtype == np.int64
+    assert arrays.task == TASK
+    lengths = np.bincount(data["episode_index"])
+    subset = load_expert_arrays(REPO_ID, recorded, episodes=[2, 0])
+    assert subset.episode_bounds == [(0, lengths[0]), (lengths[0], lengths[0] + lengths[2])]
+    assert subset.episode_index.tolist() == [0] * lengths[0] + [2] * lengths[2]
+    np.testing.assert_array_equal(subset.actions[lengths[0]:], data["action"][data["episode_index"] == 2])
+    selected = validate_expert_dataset(LeRobotDataset(REPO_ID, root=recorded, episodes=[1]))
+    assert selected.episode_bounds == [(0, lengths[1])] and set(selected.episode_index.tolist()) == {1}
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"episodes": [3]}, r"episode 3 does not exist: .* has 3 episodes \(0-2\)"),
+        ({"task": "Walker2d-v5"}, "observation.state has dim 11 but Walker2d-v5 observations have dim 17"),
+        ({"task_kwargs": {"exclude_current_positions_from_observation": False}},
+         "observation.state has dim 11 but Hopper-v5 observations have dim 12"),
+        ({"task": "Hopper-v4"}, "holds Hopper-v5 episodes but the task is Hopper-v4"),
+    ],
+)
+def test_validate_expert_dataset_errors(recorded: Path, kwargs: dict, message: str):
+    with pytest.raises(DatasetValidationError, match=message):
+        validate_expert_dataset(recorded, **kwargs)
+
+
+def test_record_deterministic(tmp_path: Path, capsys):
+    argv = ["record", "--policy", f"{__name__}:noisy_policy", "--episodes", "1", "--max-steps", "10", "--deterministic"]
+    code, _ = run_cli(argv + output_args(tmp_path / "ds"), capsys)
+    assert code == 0
+    np.testing.assert_array_equal(frames(tmp_path / "ds")["action"], replay(tanh_policy, 1, 0, 10)["action"])
+    assert read_sd2ail_metadata(tmp_path / "ds")["source"]["deterministic"] is True
+
+
+def foreign_dataset(root: Path, features: dict) -> Path:
+    """A LeRobotDataset written by LeRobot alone (no meta/sd2ail.json): one 3-frame Hopper-v5 episode."""
+    dataset = LeRobotDataset.create(REPO_ID, 125, features, root=root, use_videos=False)
+    for _ in range(3):
+        dataset.add_frame({key: np.zeros(ft["shape"], ft["dtype"]) for key, ft in features.items()} | {"task": TASK})
+    dataset.save_episode()
+    dataset.finalize()
+    return root
+
+
+def test_validate_foreign_datasets(tmp_path: Path):
+    state = {"dtype": "float32", "shape": (11,), "names": None}
+    action = {"dtype": "float32", "shape": (3,), "names": None}
+    plain = foreign_dataset(tmp_path / "plain", {"observation.state": state, "action": action})
+    arrays = validate_expert_dataset(plain)
+    assert arrays.task == TASK and arrays.episode_bounds == [(0, 3)]  # the task comes from meta/tasks.parquet
+    with pytest.raises(DatasetValidationError, match=r"has no 'action' feature \(features: observation.state, "):
+        validate_expert_dataset(foreign_dataset(tmp_path / "no-action", {"observation.state": state}))
+    wide = {"observation.state": state, "action": action | {"dtype": "float64"}}
+    with pytest.raises(DatasetValidationError, match="action has dtype float64 but expert actions must be float32"):
+        validate_expert_dataset(foreign_dataset(tmp_path / "float64", wide))
+
+
+def test_validate_missing_dataset_creates_nothing(tmp_path: Path):
+    with pytest.raises(DatasetValidationError, match="no LeRobotDataset at .*meta/info.json does not exist"):
+        load_expert_arrays(REPO_ID, tmp_path / "absent")
+    assert not (tmp_path / "absent").exists()
+
+
+@pytest.mark.parametrize(
+    "obs, actions, lengths, message",
+    [
+        (np.zeros((4, 11)), np.zeros((4, 2)), [4], "action has dim 2 but Hopper-v5 actions have dim 3"),
+        (np.zeros((4, 11)), np.zeros((3, 3)), [4], "action has 3 frames but observation.state has 4"),
+        (np.zeros(11), np.zeros((1, 3)), [1], r"observation.state has shape \(11,\) but .* need shape \(frames, 11\)"),
+        (np.full((2, 11), "x"), np.zeros((2, 3)), [2], "observation.state has dtype <U1 but Hopper-v5 observations"),
+        (np.zeros((4, 11)), np.zeros((4, 3)), [2, 1], "episode lengths sum to 3 but there are 4 frames"),
+        (np.zeros((4, 11)), np.zeros((4, 3)), [4, 0], r"episode 1 is empty \(0 frames\)"),
+        (np.zeros((4, 11)), np.array([[0, 0, 0]] * 3 + [[0, np.inf, 0]]), [2, 2],
+         r"action has 1 frames with NaN/inf values, the first at frame 3 \(episode 1\)"),
+    ],
+)
+def test_validate_arrays_errors(obs, actions, lengths, message):
+    with pytest.raises(DatasetValidationError, match=message):
+        validate_arrays(obs, actions, lengths, TASK)
+
+
+def d4rl_arrays(n: int = 25) -> dict[str, np.ndarray]:
+    """A terminal at frame 6, a timeout at frame 14, then an unterminated 10-frame tail."""
+    rng = np.random.default_rng(0)
+    arrays = {
+        "observations": rng.standard_normal((n, 11)),
+        "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+        "rewards": rng.uniform(0, 3, n).astype(np.float32),
+        "terminals": np.zeros(n, dtype=bool),
+        "timeouts": np.zeros(n, dtype=bool),
+    }
+    arrays["terminals"][6] = arrays["timeouts"][14] = True
+    arrays["next_observations"] = np.roll(arrays["observations"], -1, axis=0)
+    return arrays
+
+
+def write_h5(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    with h5py.File(path, "w") as f:
+        for key, value in arrays.items():
+            f.create_dataset(key, data=value)
+    return path
+
+
+def test_convert_d4rl(tmp_path: Path, capsys):
+    arrays = d4rl_arrays()
+    source = write_h5(tmp_path / "hopper.hdf5", arrays)
+    code, _ = run_cli(["convert", "--source", str(source)] + output_args(tmp_path / "ds"), capsys)
+    assert code == 0
+    data = frames(tmp_path / "ds")
+    assert np.bincount(data["episode_index"]).tolist() == [7, 8, 10]
+    np.testing.assert_array_equal(data["observation.state"], arrays["observations"].astype(np.float32))
+    np.testing.assert_array_equal(data["action"], arrays["actions"])
+    np.testing.assert_array_equal(data["next.reward"], arrays["rewards"])
+    assert np.flatnonzero(data["next.done"]).tolist() == [6]
+    assert np.flatnonzero(data["next.truncated"]).tolist() == [14, 24]  # the tail's last frame is truncated
+    metadata = read_sd2ail_metadata(tmp_path / "ds")
+    assert metadata["source"] == {"type": "d4rl", "path": str(source.resolve()), "episodes": [0, 1, 2]}
+    assert metadata["episode_lengths"] == [7, 8, 10]
+    assert metadata["episode_returns"] == pytest.approx(
+        [arrays["rewards"][s:e].astype(np.float64).sum() for s, e in ((0, 7), (7, 15), (15, 25))], rel=1e-12
+    )
+
+
+def test_convert_keep_best_as_a_subprocess(tmp_path: Path):
+    arrays = d4rl_arrays()
+    source = write_h5(tmp_path / "hopper.hdf5", arrays)
+    returns = [arrays["rewards"][s:e].sum() for s, e in ((0, 7), (7, 15), (15, 25))]
+    best = sorted(np.argsort(returns)[::-1][:2].tolist())
+    cli = Path(sys.executable).parent / "lerobot-sd2ail"
+    argv = [str(cli), "convert", "--source", str(source), "--keep-best", "2"] + output_args(tmp_path / "ds")
+    result = subprocess.run(argv, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "wrote 2 episodes" in result.stdout
+    assert read_sd2ail_metadata(tmp_path / "ds")["source"]["episodes"] == best
+    bounds = [(0, 7), (7, 15), (15, 25)]
+    kept = np.concatenate([arrays["actions"][slice(*bounds[i])] for i in best])
+    np.testing.assert_array_equal(frames(tmp_path / "ds")["action"], kept)
+
+
+def write_minari(folder: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
+    (folder / "data").mkdir(parents=True)
+    with h5py.File(folder / "data" / "main_data.hdf5", "w") as f:
+        for i, episode in enumerate(episodes):
+            group = f.create_group(f"episode_{i}")
+            for key, value in episode.items():
+                group.create_dataset(key, data=value)
+            group.create_group("infos").create_dataset("x", data=np.zeros(len(episode["actions"])))
+    metadata = {"dataset_id": "mujoco/hopper/test-v0", "data_format": "hdf5", "total_episodes": len(episodes),
+                "env_spec": json.dumps({"id": TASK, "max_episode_steps": 1000})}
+    (folder / "data" / "metadata.json").write_text(json.dumps(metadata))
+    return folder
+
+
+def minari_episode(steps: int, seed: int, terminated: bool = False, truncated: bool = False) -> dict:
+    rng = np.random.default_rng(seed)
+    ends = np.zeros(steps, dtype=bool)
+    return {
+        "observations": rng.standard_normal((steps + 1, 11)),
+        "actions": rng.uniform(-1, 1, (steps, 3)),
+        "rewards": rng.uniform(0, 1, steps),
+        "terminations": np.concatenate([ends[:-1], [terminated]]) if steps else ends,
+        "truncations": np.concatenate([ends[:-1], [truncated]]) if steps else ends,
+    }
+
+
+def test_convert_minari(tmp_path: Path, capsys):
+    episodes = [minari_episode(5, 0, terminated=True), minari_episode(6, 1, truncated=True), minari_episode(4, 2)]
+    source = write_minari(tmp_path / "hopper-test-v0", episodes)
+    code, _ = run_cli(["convert", "--source", str(source)] + output_args(tmp_path / "ds"), capsys)
+    assert code == 0
+    data = frames(tmp_path / "ds")
+    assert np.bincount(data["episode_index"]).tolist() == [5, 6, 4]
+    expected_obs = np.concatenate([e["observations"][:-1] for e in episodes]).astype(np.float32)
+    np.testing.assert_array_equal(data["observation.state"], expected_obs)
+    np.testing.assert_array_equal(data["action"], np.concatenate([e["actions"] for e in episodes]).astype(np.float32))
+    assert np.flatnonzero(data["next.done"]).tolist() == [4]
+    assert np.flatnonzero(data["next.truncated"]).tolist() == [10, 14]
+    source_info = read_sd2ail_metadata(tmp_path / "ds")["source"]
+    assert source_info["type"] == "minari" and source_info["env_id"] == TASK
+    assert source_info["dataset_id"] == "mujoco/hopper/test-v0"
+
+
+def tiny_sac_checkpoint(path: Path) -> Path:
+    """A real (untrained) LeRobot SAC checkpoint for Hopper: config, weights and processors."""
+    identity = {name: NormalizationMode.IDENTITY for name in ("VISUAL", "STATE", "ENV", "ACTION")}
+    config = SACConfig(
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (11,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (3,))},
+        device="cpu", normalization_mapping=identity,
+        actor_network_kwargs=ActorNetworkConfig(hidden_dims=[16]),
+        critic_network_kwargs=CriticNetworkConfig(hidden_dims=[16]),
+    )
+    preprocessor, postprocessor = make_pre_post_processors(config)
+    for part in (get_policy_class("sac")(config), preprocessor, postprocessor):
+        part.save_pretrained(path)
+    return path
+
+
+def test_record_from_a_lerobot_checkpoint(tmp_path: Path, capsys):
+    checkpoint = tiny_sac_checkpoint(tmp_path / "checkpoint")
+    argv = ["record", "--policy", str(checkpoint), "--episodes", "2", "--seed", "3", "--max-steps", "10"]
+    code, _ = run_cli(argv + output_args(tmp_path / "ds"), capsys)
+    assert code == 0
+    policy = get_policy_class("sac").from_pretrained(checkpoint)
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+
+    @torch.inference_mode()
+    def act(observation: np.ndarray) -> np.ndarray:
+        batch = preprocessor({"observation.state": torch.from_numpy(observation.astype(np.float32))[None]})
+        return postprocessor(policy.select_action(batch))[0].numpy()
+
+    set_seed(3)  # the recorder seeds the global RNGs the stochastic actor samples from
+    expected = replay(act, episodes=2, seed=3, max_steps=10)
+    data = frames(tmp_path / "ds")
+    np.testing.assert_array_equal(data["observation.state"], expected["obs"])
+    np.testing.assert_array_equal(data["action"], expected["action"])
+    assert read_sd2ail_metadata(tmp_path / "ds")["source"]["policy"] == str(checkpoint)
+
+
+def bad_d4rl(tmp_path: Path, change) -> list[str]:
+    arrays = d4rl_arrays()
+    change(arrays)
+    return ["convert", "--source", str(write_h5(tmp_path / "bad.hdf5", arrays))]
+
+
+def set_nan(arrays: dict) -> None:
+    arrays["observations"][5, 2] = np.nan
+
+
+BAD_INPUTS = {
+    "wrong obs dim": (lambda tmp: bad_d4rl(tmp, lambda a: a.update(observations=np.zeros((25, 12)))), [],
+                      "observation.state has dim 12 but Hopper-v5 observations have dim 11"),
+    "missing action": (lambda tmp: bad_d4rl(tmp, lambda a: a.pop("actions")), [],
+                       "has no 'actions' (found: next_observations, observations, rewards, terminals, timeouts)"),
+    "nan": (lambda tmp: bad_d4rl(tmp, set_nan), [],
+            "observation.state has 1 frames with NaN/inf values, the first at frame 5 (episode 0)"),
+    "empty episode": (lambda tmp: ["convert", "--source", str(write_minari(
+        tmp / "minari", [minari_episode(3, 0, terminated=True), minari_episode(0, 1), minari_episode(2, 2)]))],
+        [], "episode 1 is empty (0 frames)"),
+    "unknown task": (lambda tmp: bad_d4rl(tmp, lambda a: None), ["--task", "Hopperr-v5"],
+                     "unknown task 'Hopperr-v5': not a registered Gymnasium environment"),
+    "bad task kwargs": (lambda tmp: bad_d4rl(tmp, lambda a: None), ["--task-kwargs", '{"bogus": 1}'],
+                        "Hopper-v5 does not accept task kwargs {'bogus': 1}"),
+    "keep too many": (lambda tmp: bad_d4rl(tmp, lambda a: None) + ["--keep-best", "4"], [],
+                      "--keep-best 4 but"),
+    "bad policy spec": (lambda tmp: ["record", "--policy", "no_such_thing", "--episodes", "1"], [],
+                        "--policy no_such_thing is neither a checkpoint folder nor module:function"),
+    "missing module": (lambda tmp: ["record", "--policy", "no_such_module:act", "--episodes", "1"], [],
+                       "no module named 'no_such_module'"),
+    "wrong action shape": (lambda tmp: ["record", "--policy", f"{__name__}:four_dim_policy", "--episodes", "1"], [],
+                           "policy returned an action of shape (4,) and dtype float64 at episode 0 step 0 "
+                           "but Hopper-v5 actions have shape (3,)"),
+    "nan action": (lambda tmp: ["record", "--policy", f"{__name__}:nan_policy", "--episodes", "1"], [],
+                   "policy returned a non-finite action [nan, nan, nan] at episode 0 step 0"),
+    "no deterministic": (lambda tmp: ["record", "--policy", POLICY, "--episodes", "1", "--deterministic"], [],
+                         f"--deterministic: {POLICY} takes no 'deterministic' argument"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS)
+def test_bad_inputs_give_one_clear_error_and_write_nothing(case: str, tmp_path: Path, capsys):
+    make_argv, extra, message = BAD_INPUTS[case]
+    source_argv = make_argv(tmp_path)
+    before = sorted(tmp_path.rglob("*"))
+    code, err = run_cli(source_argv + output_args(tmp_path / "out" / "ds") + extra, capsys)
+    assert code == 2
+    last_line = err.strip().splitlines()[-1]
+    assert last_line.startswith("error: ") and message in last_line
+    assert "Traceback" not in err
+    assert sorted(tmp_path.rglob("*")) == before and not (tmp_path / "out").exists()
+
+
+def test_existing_output_folder_is_refused_untouched(tmp_path: Path, capsys):
+    root = tmp_path / "ds"
+    root.mkdir()
+    (root / "keep.txt").write_text("mine")
+    argv = ["record", "--policy", POLICY, "--episodes", "1"] + output_args(root)
+    code, err = run_cli(argv, capsys)
+    assert code == 2 and err.strip() == f"error: output folder {root} already exists; choose a new --root"
+    assert [p.name for p in root.iterdir()] == ["keep.txt"] and (root / "keep.txt").read_text() == "mine"
+
+
+def test_interrupted_write_removes_only_what_it_created(tmp_path: Path):
+    """Ctrl-C while LeRobot writes 20 episodes: the new folders go, the existing parent stays as it was."""
+    frames_, episodes = 3000, 20
+    data = Trajectories(np.zeros((frames_, 11)), np.zeros((frames_, 3)), np.zeros(frames_), np.zeros(frames_, bool),
+                        np.zeros(frames_, bool), np.full(episodes, frames_ // episodes))
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 0.3)  # writing 3000 frames takes seconds
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            write_expert_dataset(data, REPO_ID, tmp_path / "new" / "deeper" / "ds", TASK)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    gc.collect()  # LeRobot's writers flush buffered metadata when collected
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,79 @@
+"""The `mujoco` env type through LeRobot's own factory, and plugin registration."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from lerobot.envs.factory import make_env
+
+from lerobot_sd2ail.envs import MujocoEnv, UnknownTaskError
+
+
+def test_make_env_gives_what_lerobot_eval_needs():
+    cfg = MujocoEnv(task="Hopper-v5", render_every=1)
+    assert cfg.fps == 125
+    assert cfg.features["agent_pos"].shape == (11,) and cfg.features["action"].shape == (3,)
+    envs = make_env(cfg, n_envs=1)["mujoco"][0]
+    try:
+        obs, info = envs.reset(seed=0)
+        assert set(obs) == {"agent_pos"}
+        assert obs["agent_pos"].shape == (1, 11) and obs["agent_pos"].dtype == np.float32
+        obs, reward, terminated, truncated, info = envs.step(np.zeros((1, 3), dtype=np.float32))
+        assert obs["agent_pos"].shape == (1, 11) and reward.shape == (1,)
+        assert "is_success" in info and not info["is_success"][0]
+        assert envs.call("_max_episode_steps")[0] == 1000
+        frame = envs.call("render")[0]
+        assert frame.dtype == np.uint8 and frame.shape == (64, 64, 3) and frame.any()
+    finally:
+        envs.close()
+
+
+def test_episode_length_overrides_the_time_limit():
+    envs = make_env(MujocoEnv(task="Hopper-v5", episode_length=7, render_every=0), n_envs=1)["mujoco"][0]
+    try:
+        assert envs.call("_max_episode_steps")[0] == 7
+        envs.reset(seed=0)
+        for _ in range(7):
+            _, _, terminated, truncated, _ = envs.step(np.zeros((1, 3), dtype=np.float32))
+        assert truncated[0] and not terminated[0]
+        frame = envs.call("render")[0]
+        assert frame.shape == (64, 64, 3) and not frame.any()  # render_every=0: black frames, no OpenGL
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("include_cfrc_ext, obs_dim", [(False, 27), (True, 105)])
+def test_task_kwargs_reach_the_env(include_cfrc_ext: bool, obs_dim: int):
+    cfg = MujocoEnv(task="Ant-v5", task_kwargs={"include_cfrc_ext_in_observation": include_cfrc_ext}, render_every=0)
+    assert cfg.features["agent_pos"].shape == (obs_dim,)
+    envs = make_env(cfg, n_envs=1)["mujoco"][0]
+    try:
+        obs, _ = envs.reset(seed=0)
+        assert obs["agent_pos"].shape == (1, obs_dim)
+    finally:
+        envs.close()
+
+
+def test_importing_the_package_registers_the_policy_and_env_types():
+    script = (
+        "import json\n"
+        "from lerobot.configs.policies import PreTrainedConfig\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "before = [sorted(PreTrainedConfig.get_known_choices()), sorted(EnvConfig.get_known_choices())]\n"
+        "import lerobot_sd2ail\n"
+        "after = [sorted(PreTrainedConfig.get_known_choices()), sorted(EnvConfig.get_known_choices())]\n"
+        "print(json.dumps([before, after]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    (policies_before, envs_before), (policies_after, envs_after) = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "sd2ail" not in policies_before and "mujoco" not in envs_before
+    assert "sd2ail" in policies_after and "mujoco" in envs_after
+
+
+def test_unknown_task_is_a_clear_error():
+    with pytest.raises(UnknownTaskError, match=r"unknown task 'Hopperr-v5': not a registered Gymnasium environment"):
+        MujocoEnv(task="Hopperr-v5")
+    with pytest.raises(UnknownTaskError, match="--env.task is required"):
+        MujocoEnv(task=None)

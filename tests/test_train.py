@@ -1,0 +1,105 @@
+"""Real lerobot-train / lerobot-eval runs of sd2ail in subprocesses (no plugin flag): train, eval, exact resume, errors."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import DEMO_REPO_ID
+from safetensors.torch import load_file
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+TINY = [
+    "--policy.type=sd2ail", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.warmup_steps=50",
+    "--policy.agent_batch_size=32", "--policy.expert_batch_size=8", "--policy.num_generated_per_update=32",
+    "--policy.disc_hidden_dim=32", "--policy.actor_hidden_dims=[32,32]", "--policy.critic_hidden_dims=[32,32]",
+    "--policy.eta_anneal_steps=200", "--policy.log_freq=50", "--batch_size=1", "--num_workers=0", "--seed=3",
+    "--env.type=mujoco", "--env.task=Hopper-v5", "--env.render_every=0", "--log_freq=50",
+]
+
+
+def train(args: list[str], check: bool = True) -> subprocess.CompletedProcess:
+    out = subprocess.run([str(BIN / "lerobot-train"), *args], env=ENV, capture_output=True, text=True, timeout=600)
+    if check and out.returncode != 0:
+        raise AssertionError(out.stdout[-3000:] + out.stderr[-5000:])
+    return out
+
+
+def data_args(root: Path, episodes: str | None = "[0]") -> list[str]:
+    args = [f"--dataset.repo_id={DEMO_REPO_ID}", f"--dataset.root={root}"]
+    return args + ([f"--dataset.episodes={episodes}"] if episodes else [])
+
+
+@pytest.fixture(scope="module")
+def trained(hopper_demos, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "run"
+    args = [*TINY, *data_args(hopper_demos), "--steps=200", "--save_freq=100", "--eval_freq=200",
+            "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}"]
+    result = train(args)
+    log = result.stdout + result.stderr
+    assert "1 expert trajectories" in log  # --dataset.episodes=[0] is what PEDR sees
+    assert "avg_sum_reward" in log  # lerobot-train's own eval ran on the mujoco env
+    assert "pseudo_buffer=" in log and "d_real=" in log  # the policy's own metrics line
+    return out
+
+
+def test_train_writes_checkpoints_with_buffers(trained: Path):
+    last = trained / "checkpoints" / "last"
+    model = last / "pretrained_model"
+    assert (model / "model.safetensors").is_file() and (model / "config.json").is_file()
+    config = json.loads((model / "config.json").read_text())
+    assert config["type"] == "sd2ail" and config["env_task"] == "Hopper-v5"
+    state = load_file(str(last / "sd2ail_state" / "buffers.safetensors"))
+    assert state["agent.obs"].shape == (200, 11) and "expert0.priority" in state and "expert1.priority" not in state
+    assert not list(model.glob("*buffers*"))  # nothing from the buffers is in what gets pushed
+
+
+def test_lerobot_eval_on_the_checkpoint(trained: Path, tmp_path: Path):
+    out = subprocess.run(
+        [str(BIN / "lerobot-eval"), f"--policy.path={trained / 'checkpoints/last/pretrained_model'}",
+         "--env.type=mujoco", "--env.task=Hopper-v5", "--env.render_every=0", "--eval.n_episodes=2",
+         "--eval.batch_size=2", "--policy.device=cpu", f"--output_dir={tmp_path / 'eval'}"],
+        env=ENV, capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-4000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    rewards = info["per_task"][0]["metrics"]["sum_rewards"]
+    assert info["overall"]["n_episodes"] == 2 and len(rewards) == 2
+    assert info["overall"]["avg_sum_reward"] == pytest.approx(sum(rewards) / 2)
+
+
+def test_resume_is_exact(hopper_demos, tmp_path: Path):
+    """2n uninterrupted steps == n steps + --resume + n steps: identical weights, buffers and RNG stream."""
+    common = [*TINY, *data_args(hopper_demos, "[0,2]"), "--save_freq=60"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    train([*common, "--steps=120", f"--output_dir={straight}"])
+    train([*common, "--steps=60", f"--output_dir={split}"])
+    config = split / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    train([f"--config_path={config}", "--resume=true", "--steps=120"])
+    a = load_file(str(straight / "checkpoints/000120/pretrained_model/model.safetensors"))
+    b = load_file(str(split / "checkpoints/000120/pretrained_model/model.safetensors"))
+    assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
+    sa = load_file(str(straight / "checkpoints/000120/sd2ail_state/buffers.safetensors"))
+    sb = load_file(str(split / "checkpoints/000120/sd2ail_state/buffers.safetensors"))
+    assert sa.keys() == sb.keys() and all((sa[k] == sb[k]).all() for k in sa)
+    scalars_a = json.loads((straight / "checkpoints/000120/sd2ail_state/state.json").read_text())
+    scalars_b = json.loads((split / "checkpoints/000120/sd2ail_state/state.json").read_text())
+    assert scalars_a == scalars_b and scalars_a["env.steps"] == 120
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--env.task=Walker2d-v5"], "observation.state dim 11 but Walker2d-v5 expects dim 17"),
+        (["--env.task=Hoppr-v5"], "unknown task 'Hoppr-v5'"),
+        (["--steps=40"], "--steps=40 gives 40 env steps, not more than the 50 random warm-up steps"),
+    ],
+)
+def test_clear_errors_before_training(hopper_demos, tmp_path: Path, extra: list[str], message: str):
+    out = train([*TINY, *data_args(hopper_demos), "--steps=100", f"--output_dir={tmp_path / 'run'}", *extra],
+                check=False)
+    assert out.returncode != 0 and message in out.stdout + out.stderr
+    assert not (tmp_path / "run" / "checkpoints").exists()
