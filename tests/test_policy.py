@@ -278,3 +278,15 @@ def test_dataset_env_mismatch_is_a_clear_error(hopper_demos):
         make(hopper_demos, env_task="Walker2d-v5")
     with pytest.raises(ValueError, match="unknown task 'Hoppr-v5'"):
         make(hopper_demos, env_task="Hoppr-v5")
+
+
+def test_image_only_dataset_is_a_clear_error():
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    config = SD2AILConfig(
+        device="cpu",
+        input_features={"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 64, 64))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (3,))},
+    )
+    with pytest.raises(ValueError, match=r"needs a state observation 'observation.state'.*image-only"):
+        SD2AILPolicy(config)
