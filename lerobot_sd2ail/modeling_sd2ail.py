@@ -6,7 +6,7 @@ import logging
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +48,6 @@ class OnlineRun:
     admitted: int = 0
     last_expert_batch: Tensor | None = None
     did_update: bool = False
-    metrics: dict[str, float] = field(default_factory=dict)
     log_clock: tuple[float, int] = (0.0, 0)
 
     def state_dict(self) -> tuple[dict[str, Tensor], dict]:
@@ -348,7 +347,7 @@ class SD2AILPolicy(PreTrainedPolicy):
             metrics.update(tau=run.tau_conf, pseudo_buffer=len(run.pseudo), pseudo_admitted=run.admitted)
             metrics["pseudo_admission_rate"] = run.admitted / self.config.num_generated_per_update
         freq = self.config.log_freq
-        if freq and run.updates and run.updates % freq == 0 and run.did_update | self.config.behavior_cloning:
+        if freq and run.updates and run.updates % freq == 0 and (run.did_update or self.config.behavior_cloning):
             now, steps = time.perf_counter(), metrics.get("env_steps", run.updates)
             rate = (steps - run.log_clock[1]) / max(now - run.log_clock[0], 1e-9)
             run.log_clock = (now, steps)
