@@ -39,15 +39,6 @@ def make_task_env(task: str, task_kwargs: TaskKwargs | None = None, **render: An
     return gym.make(task, **(task_kwargs or {}), **render)
 
 
-def task_dims(task: str, task_kwargs: TaskKwargs | None = None) -> tuple[int, int]:
-    """(observation dim, action dim) read from the real env's spaces."""
-    env = make_task_env(task, task_kwargs)
-    try:
-        return int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
-    finally:
-        env.close()
-
-
 class LeRobotMujocoWrapper(gym.Wrapper):
     """Dict observations {"agent_pos"}, `info["is_success"]`, and cheap, sparse rendering.
 

@@ -69,13 +69,10 @@ def find_train_context() -> TrainContext | None:
 
 def dataset_task(meta) -> tuple[str | None, dict]:
     """(task id, task kwargs) recorded in an expert dataset: meta/sd2ail.json, else its single task string."""
-    from lerobot_sd2ail.datasets import read_sd2ail_metadata
+    from lerobot_sd2ail.datasets import _dataset_task, read_sd2ail_metadata
 
-    recorded = read_sd2ail_metadata(meta.root) or {}
-    if recorded.get("task"):
-        return recorded["task"], dict(recorded.get("task_kwargs") or {})
-    tasks = list(meta.tasks.index) if meta.tasks is not None else []
-    return (tasks[0], {}) if len(tasks) == 1 else (None, {})
+    recorded = read_sd2ail_metadata(meta.root)
+    return _dataset_task(Path(meta.root), recorded), dict((recorded or {}).get("task_kwargs") or {})
 
 
 def resolve_task(config, context: TrainContext | None, meta) -> None:
