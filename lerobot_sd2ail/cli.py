@@ -20,6 +20,7 @@ from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
 from lerobot.utils.random_utils import set_seed
 from tqdm import tqdm
 
+from lerobot_sd2ail.bench import add_bench
 from lerobot_sd2ail.datasets import (
     DatasetValidationError,
     Trajectories,
@@ -223,11 +224,74 @@ def add_convert(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run_convert)
 
 
-VERBS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (add_record, add_convert)
+def _load_sd2ail(spec: str) -> tuple[Any, Path, str]:
+    """(policy, local folder, description) of an SD2AIL checkpoint with a diffusion model to sample from."""
+    from lerobot_sd2ail.hub import HubError, checkpoint_dir
+    from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+
+    local, source = checkpoint_dir(spec)
+    config = PreTrainedConfig.from_pretrained(local)
+    if config.type != "sd2ail" or not config.uses_pseudo_experts or config.env_task is None:
+        raise HubError(f"--policy.path {spec} is not a trained SD2AIL checkpoint with a diffusion discriminator "
+                       f"(type {config.type}, variant switches reward_source/discriminator_type/use_pseudo_experts)")
+    policy = SD2AILPolicy.from_pretrained(local, config=config)
+    return policy, local, source
+
+
+def run_synthesize(args: argparse.Namespace) -> int:
+    from lerobot_sd2ail import hub, synthetic
+
+    root = _output_root(args)
+    check_new_root(root)
+    torch.set_num_threads(args.threads)
+    policy, local, source = _load_sd2ail(args.policy_path)
+    summary = hub.read_summary(local)
+    tau, tau_source = args.tau, "--tau"
+    if tau is None:
+        if "tau" not in summary:
+            raise DatasetValidationError(f"{source} records no tau ({hub.SUMMARY_FILE}): pass --tau")
+        tau, tau_source = summary["tau"], f"mean D of the checkpoint's {summary['tau_frames']} real expert frames"
+    step = int(summary.get("step", synthetic.UNKNOWN_STEP))
+    set_seed(args.seed)
+    data, candidates = synthetic.sample_checkpoint(policy, args.num_samples, tau, step, args.batch_size,
+                                                   args.max_candidates)
+    provenance = {"generated_by": f"`lerobot-sd2ail synthesize` (seed {args.seed})", "source": f"`{source}`",
+                  "step": step, "tau": tau, "tau_source": tau_source, "candidates": candidates, "seed": args.seed}
+    synthetic.write_pseudo_expert_dataset(data, args.repo_id, root, policy.config.env_task,
+                                          policy.config.env_task_kwargs, provenance)
+    print(f"wrote {len(data)} pseudo-experts of {policy.config.env_task} to {root}: {candidates} candidates, "
+          f"{len(data) / candidates:.1%} with D > tau = {tau:.4g}")
+    if args.push_to_hub:
+        hub.push_dataset(root, args.repo_id, args.private)
+        print(f"pushed {root} to the dataset {args.repo_id}")
+    return 0
+
+
+def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("synthesize", help="sample pseudo-experts from an SD2AIL checkpoint")
+    parser.add_argument("--policy.path", dest="policy_path", required=True,
+                        help="SD2AIL checkpoint: local pretrained_model (or checkpoint) folder, or a Hub model id")
+    parser.add_argument("--num-samples", type=_positive_int, required=True, help="admitted samples to write")
+    parser.add_argument("--repo-id", required=True, help="dataset repo id, e.g. user/hopper-pseudo-experts")
+    parser.add_argument("--root", type=Path, help="output folder (must not exist; default $HF_LEROBOT_HOME/<repo-id>)")
+    parser.add_argument("--tau", type=float, help="admission threshold D > tau (default: the checkpoint's mean D "
+                        "of its real experts, recorded in sd2ail_summary.json)")
+    parser.add_argument("--seed", type=int, default=0, help="torch seed of the sampling")
+    parser.add_argument("--batch-size", type=_positive_int, default=1024, help="candidates per reverse-diffusion pass")
+    parser.add_argument("--max-candidates", type=_positive_int, help="give up after this many (default 100 x N)")
+    parser.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
+    parser.add_argument("--push-to-hub", action="store_true", help="push the dataset to the Hub as --repo-id")
+    parser.add_argument("--private", action="store_true", help="create the Hub repo as private")
+    parser.set_defaults(run=run_synthesize)
+
+
+VERBS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
+    add_record, add_convert, add_synthesize, add_bench
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lerobot-sd2ail", description="Expert LeRobotDatasets for SD2AIL.")
+    parser = argparse.ArgumentParser(prog="lerobot-sd2ail", description="Expert and pseudo-expert datasets for SD2AIL.")
     subparsers = parser.add_subparsers(dest="verb", required=True)
     for add_verb in VERBS:
         add_verb(subparsers)
@@ -235,13 +299,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one verb; a bad input prints `error: <message>` to stderr and returns 2."""
+    """Run one verb; a bad input prints `error: <message>` to stderr and returns 2 (a failed Hub transfer: 1)."""
+    from lerobot_sd2ail.hub import HubError
+
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
     except DatasetValidationError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except HubError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -5,15 +5,28 @@ Defaults follow the paper where it is explicit and the reference code (positron-
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
+import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
-from lerobot.optim.optimizers import AdamConfig
+from lerobot.optim.optimizers import AdamConfig, OptimizerConfig, OptimizerParams
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 REWARD_SOURCES = ("discriminator", "env")
+INFERENCE_PRECISIONS = ("auto", "bfloat16", "float32")
 DISCRIMINATOR_TYPES = ("diffusion", "mlp")
+
+
+@OptimizerConfig.register_subclass("sd2ail_adam")
+@dataclass
+class FusedAdamConfig(AdamConfig):
+    """lerobot's Adam with torch's fused kernel (one pass over all params instead of a per-tensor loop)."""
+
+    def build(self, params: OptimizerParams) -> torch.optim.Optimizer:
+        kwargs = asdict(self)
+        kwargs.pop("grad_clip_norm")
+        return torch.optim.Adam(params, fused=True, **kwargs)
 
 
 @PreTrainedConfig.register_subclass("sd2ail")
@@ -44,6 +57,7 @@ class SD2AILConfig(PreTrainedConfig):
     disc_hidden_dim: int = 256  # width of the noise predictor eps_phi (reference: 256 Hopper, 128 others)
     disc_num_layers: int = 3  # hidden Linear+Mish blocks of eps_phi
     time_embed_dim: int = 16  # sinusoidal embedding of t
+    disc_inference_precision: str = "auto"  # no-grad D passes (reward, filter, sampling): auto|bfloat16|float32
     disc_lr: float = 3e-5  # Adam lr of the discriminator (reference)
     disc_betas: tuple[float, float] = (0.9, 0.999)
     gradient_penalty_weight: float = 0.0  # lambda_GP (reference: 0 Hopper, 1e-3 Walker2d, 0.1 HalfCheetah/Ant)
@@ -55,6 +69,9 @@ class SD2AILConfig(PreTrainedConfig):
     tau_init: float = 1.0  # tau before the first real-expert batch (nothing is admitted)
     pseudo_buffer_capacity: int = 100_000  # pooled FIFO pseudo-expert buffer
     pseudo_to_real_ratio: int = 7  # pseudo : real experts per discriminator batch (7k : k)
+    pseudo_seed_dataset: str | None = None  # pseudo-expert dataset (folder or Hub id) pre-filling the buffer
+    pseudo_export: bool = False  # write the pseudo-expert buffer as a LeRobotDataset in each checkpoint/pseudo_experts
+    pseudo_export_repo_id: str | None = None  # at the end of training (push_to_hub): push the final buffer to this id
 
     # --- PEDR (paper Sec. 3.3) ---
     expert_batch_size: int = 64  # k real experts per discriminator batch, split evenly over trajectories
@@ -104,6 +121,10 @@ class SD2AILConfig(PreTrainedConfig):
             raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got '{self.reward_source}'")
         if self.discriminator_type not in DISCRIMINATOR_TYPES:
             raise ValueError(f"discriminator_type must be one of {DISCRIMINATOR_TYPES}, got '{self.discriminator_type}'")
+        if self.disc_inference_precision not in INFERENCE_PRECISIONS:
+            raise ValueError(
+                f"disc_inference_precision must be one of {INFERENCE_PRECISIONS}, got '{self.disc_inference_precision}'"
+            )
         if self.diffusion_steps < 1:
             raise ValueError(f"diffusion_steps (T) must be >= 1, got {self.diffusion_steps}")
         if not 0.0 < self.beta_start < self.beta_end < 1.0:
@@ -112,6 +133,13 @@ class SD2AILConfig(PreTrainedConfig):
             raise ValueError("expert_batch_size and agent_batch_size must be >= 1")
         if self.env_steps_per_update < 1 or self.disc_updates_every < 1:
             raise ValueError("env_steps_per_update and disc_updates_every must be >= 1")
+        pseudo_io = {"pseudo_seed_dataset": self.pseudo_seed_dataset, "pseudo_export": self.pseudo_export,
+                     "pseudo_export_repo_id": self.pseudo_export_repo_id}
+        if any(pseudo_io.values()) and not self.uses_pseudo_experts:
+            used = ", ".join(name for name, value in pseudo_io.items() if value)
+            raise ValueError(f"{used} needs pseudo-experts (a diffusion discriminator with use_pseudo_experts=true)")
+        if self.pseudo_export_repo_id and not self.push_to_hub:
+            raise ValueError("pseudo_export_repo_id is pushed with the model at the end of training: needs push_to_hub")
 
     @property
     def uses_discriminator(self) -> bool:
@@ -139,9 +167,9 @@ class SD2AILConfig(PreTrainedConfig):
     def reward_delta_indices(self) -> None:
         return None
 
-    def get_optimizer_preset(self) -> AdamConfig:
+    def get_optimizer_preset(self) -> FusedAdamConfig:
         """One Adam; each part (discriminator, critic, actor, temperature) is a param group with its own lr/betas."""
-        return AdamConfig(lr=self.critic_lr, betas=self.sac_betas, weight_decay=0.0, grad_clip_norm=0.0)
+        return FusedAdamConfig(lr=self.critic_lr, betas=self.sac_betas, weight_decay=0.0, grad_clip_norm=0.0)
 
     def get_scheduler_preset(self) -> None:
         return None

@@ -11,7 +11,7 @@ import contextlib
 import json
 import shutil
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -212,28 +212,38 @@ def write_expert_dataset(
         DONE: np.asarray(data.terminated, dtype=bool).reshape(-1, 1),
         TRUNCATED: np.asarray(data.truncated, dtype=bool).reshape(-1, 1),
     }
+    with new_lerobot_dataset(repo_id, fps, _expert_features(obs_dim, act_dim), root) as dataset:
+        for start, end in tqdm(data.bounds, desc=f"write {root.name}", unit="episode", disable=None):
+            for t in range(start, end):
+                dataset.add_frame({key: values[t] for key, values in columns.items()} | {"task": task})
+            dataset.save_episode()
+        dataset.finalize()
+        (root / METADATA_PATH).write_text(metadata_text)
+    return root
+
+
+@contextlib.contextmanager
+def new_lerobot_dataset(repo_id: str, fps: int, features: dict[str, dict], root: Path) -> Iterator[LeRobotDataset]:
+    """`LeRobotDataset.create` at the new folder `root`; if the block fails, the folders this created are removed.
+
+    The block calls `finalize()` itself; LeRobot's progress bars and its stats warnings on bool / (1,) columns are off.
+    """
     created = root
     while not created.parent.exists():
         created = created.parent
     dataset: LeRobotDataset | None = None
     try:
-        dataset = LeRobotDataset.create(repo_id, fps, _expert_features(obs_dim, act_dim), root=root, use_videos=False)
+        dataset = LeRobotDataset.create(repo_id, fps, features, root=root, use_videos=False)
         with SuppressProgressBars(), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # LeRobot's stats: bool -> uint8 histograms
             warnings.filterwarnings("ignore", "Conversion of an array with ndim > 0", DeprecationWarning)  # (1,) cells
-            for start, end in tqdm(data.bounds, desc=f"write {root.name}", unit="episode", disable=None):
-                for t in range(start, end):
-                    dataset.add_frame({key: values[t] for key, values in columns.items()} | {"task": task})
-                dataset.save_episode()
-        dataset.finalize()
-        (root / METADATA_PATH).write_text(metadata_text)
+            yield dataset
     except BaseException:
         if dataset is not None:
             with contextlib.suppress(Exception):
                 dataset.finalize()  # LeRobot's buffered writers would re-create files when garbage-collected
         shutil.rmtree(created, ignore_errors=True)
         raise
-    return root
 
 
 def _close_open_episodes(data: Trajectories) -> Trajectories:

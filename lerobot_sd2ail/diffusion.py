@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from contextlib import AbstractContextManager, nullcontext
 
 import torch
 from torch import Tensor, nn
@@ -25,11 +26,13 @@ class _MishFunction(torch.autograd.Function):
 
 
 class Mish(nn.Module):
-    """Numerically equivalent to nn.Mish (inf-safe), ~8x faster forward on CPU."""
+    """Numerically equivalent to nn.Mish (inf-safe), ~8x faster forward on CPU; always computed in float32
+    (bf16 matmul outputs under autocast are upcast first: CPU exp in bf16 is ~5x slower than in float32)."""
 
     def forward(self, x: Tensor) -> Tensor:
         if torch.is_grad_enabled() and x.requires_grad:
             return _MishFunction.apply(x)
+        x = x.float()
         u = torch.exp(x).add_(1.0).square_().add_(1.0)
         return torch.addcdiv(x, x, u, value=-2.0)
 
@@ -49,10 +52,15 @@ class SinusoidalTimeEmbedding(nn.Module):
 
 
 class NoisePredictor(nn.Module):
-    """eps_phi(x_t, t): the reference's time-embedded Mish MLP (not a UNet)."""
+    """eps_phi(x_t, t) = MLP(cat(x_t, temb(t))): the reference's time-embedded Mish MLP (not a UNet).
 
-    def __init__(self, x_dim: int, hidden_dim: int = 256, num_layers: int = 3, time_dim: int = 16):
+    t takes only T values, so the first layer's time half plus its bias is a (T, hidden) table computed once per
+    call: W [x_t; temb(t)] + b = W_x x_t + (W_t temb(t) + b). Same parameters and result, less work per row.
+    """
+
+    def __init__(self, x_dim: int, steps: int, hidden_dim: int = 256, num_layers: int = 3, time_dim: int = 16):
         super().__init__()
+        self.x_dim, self.steps = x_dim, steps
         self.time_mlp = nn.Sequential(
             SinusoidalTimeEmbedding(time_dim),
             nn.Linear(time_dim, 2 * time_dim),
@@ -67,12 +75,38 @@ class NoisePredictor(nn.Module):
         layers.append(nn.Linear(hidden_dim, x_dim))
         self.mid = nn.Sequential(*layers)
 
-    def forward(self, x_t: Tensor, t: Tensor) -> Tensor:
-        return self.mid(torch.cat([x_t, self.time_mlp(t)], dim=-1))
+    def time_table(self) -> Tensor:
+        """(T, hidden): the first layer's time half plus its bias, W_t temb(t) + b, for every step t."""
+        first = self.mid[0]
+        temb = self.time_mlp(torch.arange(self.steps, device=first.weight.device))
+        return torch.addmm(first.bias, temb, first.weight[:, self.x_dim :].t())
+
+    def forward(self, x_t: Tensor, t: Tensor | int, table: Tensor | None = None) -> Tensor:
+        """Noise prediction for rows x_t at steps t (per-row steps, or one int for all rows)."""
+        table = self.time_table() if table is None else table
+        h = torch.addmm(table[t], x_t, self.mid[0].weight[:, : self.x_dim].t())
+        return self.mid[1:](h)
+
+
+def native_bf16(device: torch.device | str) -> bool:
+    """Whether `device` runs bfloat16 matmuls natively (CUDA with bf16, or a CPU with AVX512-BF16/AMX)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":  # oneDNN also "supports" bf16 on plain AVX-512 by emulation, which is slower than fp32
+        checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+        return torch.backends.mkldnn.is_available() and any(getattr(torch.cpu, c, lambda: False)() for c in checks)
+    return False
 
 
 class GaussianDiffusion(nn.Module):
-    """Linear-beta DDPM over T steps (t = 0 .. T-1 index beta_1 .. beta_T)."""
+    """Linear-beta DDPM over T steps (t = 0 .. T-1 index beta_1 .. beta_T).
+
+    `inference_dtype` (e.g. torch.bfloat16) autocasts the no-grad passes (all-T confidence, reverse sampling);
+    the trained loss always runs in float32.
+    """
+
+    inference_dtype: torch.dtype | None = None
 
     def __init__(
         self,
@@ -89,7 +123,7 @@ class GaussianDiffusion(nn.Module):
         self.x_dim = x_dim
         self.steps = steps
         self.action_slice = action_slice
-        self.eps_model = NoisePredictor(x_dim, hidden_dim, num_layers, time_dim)
+        self.eps_model = NoisePredictor(x_dim, steps, hidden_dim, num_layers, time_dim)
         betas = torch.linspace(beta_start, beta_end, steps, dtype=torch.float64)
         alphas = 1.0 - betas
         alpha_bar = torch.cumprod(alphas, dim=0)
@@ -104,6 +138,12 @@ class GaussianDiffusion(nn.Module):
         }
         for name, value in schedule.items():
             self.register_buffer(name, value.float(), persistent=False)
+        self._floats = {name: value.float().tolist() for name, value in schedule.items()}  # scalars for sampling
+
+    def _inference(self) -> AbstractContextManager:
+        if self.inference_dtype is None or torch.is_grad_enabled():
+            return nullcontext()
+        return torch.autocast(self.betas.device.type, dtype=self.inference_dtype)
 
     def q_sample(self, x0: Tensor, t: Tensor, noise: Tensor) -> Tensor:
         """x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps."""
@@ -122,22 +162,24 @@ class GaussianDiffusion(nn.Module):
         t = torch.arange(self.steps, device=x0.device).repeat_interleave(n)
         x0_rep = x0.repeat(self.steps, 1)
         noise = torch.randn_like(x0_rep)
-        eps_hat = self.eps_model(self.q_sample(x0_rep, t, noise), t)
-        return torch.exp(-(eps_hat - noise).pow(2)).view(self.steps, n, -1).mean(dim=(0, 2))
+        with self._inference():
+            eps_hat = self.eps_model(self.q_sample(x0_rep, t, noise), t)
+        return torch.exp(-(eps_hat.float() - noise).pow(2)).view(self.steps, n, -1).mean(dim=(0, 2))
 
     def sample(self, n: int, action_low: float = -1.0, action_high: float = 1.0) -> Tensor:
         """Ancestral reverse diffusion from N(0, I): x_{t-1} = mu(x_t, t) + sigma_t z, sigma_t^2 = beta_t.
 
         The action dims of each x_0 prediction are clamped to the (normalised) action bounds.
         """
-        device = self.betas.device
-        x = torch.randn(n, self.x_dim, device=device)
-        for step in reversed(range(self.steps)):
-            t = torch.full((n,), step, device=device, dtype=torch.long)
-            eps_hat = self.eps_model(x, t)
-            x0_hat = (x - self.sqrt_one_minus_alpha_bar[step] * eps_hat) / self.sqrt_alpha_bar[step]
-            x0_hat[:, self.action_slice] = x0_hat[:, self.action_slice].clamp(action_low, action_high)
-            x = self.posterior_c0[step] * x0_hat + self.posterior_ct[step] * x
-            if step > 0:
-                x = x + self.betas[step].sqrt() * torch.randn_like(x)
+        f = self._floats
+        x = torch.randn(n, self.x_dim, device=self.betas.device)
+        with self._inference():  # one autocast region: parameters are cast once, not once per step
+            table = self.eps_model.time_table()
+            for step in reversed(range(self.steps)):
+                eps_hat = self.eps_model(x, step, table).float()
+                x0_hat = (x - f["sqrt_one_minus_alpha_bar"][step] * eps_hat) / f["sqrt_alpha_bar"][step]
+                x0_hat[:, self.action_slice].clamp_(action_low, action_high)
+                x = torch.add(f["posterior_ct"][step] * x, x0_hat, alpha=f["posterior_c0"][step])
+                if step > 0:
+                    x.add_(torch.randn_like(x), alpha=math.sqrt(f["betas"][step]))
         return x

@@ -4,28 +4,32 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from huggingface_hub import ModelCard
+from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import OBS_STATE
+from safetensors.torch import load_file
 from torch import Tensor
 
+from lerobot_sd2ail.analysis import TrainingAnalysis
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
+from lerobot_sd2ail.diffusion import native_bf16
 from lerobot_sd2ail.discriminator import discriminator_loss, gradient_penalty, make_discriminator, surrogate_reward
 from lerobot_sd2ail.online import (
     STATE_DIR,
     Collector,
+    OnlineRun,
     SignalCheckpointer,
     TrainContext,
     find_train_context,
     load_state,
     resolve_task,
     save_state,
+    tune_allocator,
 )
 from lerobot_sd2ail.pedr import ExpertReplay, PrioritizedBuffer
 from lerobot_sd2ail.pseudo_experts import synthesize
@@ -33,59 +37,9 @@ from lerobot_sd2ail.replay import AgentReplay
 from lerobot_sd2ail.sac import SAC
 
 
-@dataclass
-class OnlineRun:
-    """Everything an online run owns besides the weights: buffers, the env and counters (all resumable)."""
-
-    experts: ExpertReplay
-    replay: AgentReplay | None
-    pseudo: PrioritizedBuffer | None
-    collector: Collector | None
-    signals: SignalCheckpointer | None
-    rng_state: Tensor  # the policy's own torch RNG stream (lerobot's dataloader draws from the global one)
-    updates: int = 0
-    tau_conf: float = 1.0
-    admitted: int = 0
-    last_expert_batch: Tensor | None = None
-    did_update: bool = False
-    log_clock: tuple[float, int] = (0.0, 0)
-
-    def state_dict(self) -> tuple[dict[str, Tensor], dict]:
-        tensors, scalars = self.experts.state_dict()
-        for part in (self.replay, self.collector):
-            if part is not None:
-                t, s = part.state_dict()
-                tensors.update(t)
-                scalars.update(s)
-        if self.pseudo is not None:
-            t, s = self.pseudo.state_dict("pseudo")
-            tensors.update(t)
-            scalars.update(s)
-        scalars.update({"updates": self.updates, "tau_conf": self.tau_conf, "admitted": self.admitted})
-        tensors["rng_state"] = self.rng_state.clone()
-        return tensors, scalars
-
-    def load_state_dict(self, tensors: dict[str, Tensor], scalars: dict) -> None:
-        self.experts.load_state_dict(tensors, scalars)
-        for part in (self.replay, self.collector):
-            if part is not None:
-                part.load_state_dict(tensors, scalars)
-        if self.pseudo is not None:
-            self.pseudo.load_state_dict("pseudo", tensors, scalars)
-        self.updates, self.tau_conf = int(scalars["updates"]), float(scalars["tau_conf"])
-        self.admitted = int(scalars["admitted"])
-        self.rng_state = tensors["rng_state"].clone()
-
-    @contextmanager
-    def own_rng(self) -> Iterator[None]:
-        """Run a block on this run's RNG stream, leaving the global torch RNG untouched."""
-        outer = torch.get_rng_state()
-        torch.set_rng_state(self.rng_state)
-        try:
-            yield
-        finally:
-            self.rng_state = torch.get_rng_state()
-            torch.set_rng_state(outer)
+def _fmt(value: float) -> str:
+    """Counters exactly, everything else to 4 significant digits."""
+    return str(value) if isinstance(value, int) else f"{value:.4g}"
 
 
 class SD2AILPolicy(PreTrainedPolicy):
@@ -127,7 +81,22 @@ class SD2AILPolicy(PreTrainedPolicy):
                 num_layers=config.disc_num_layers,
                 time_dim=config.time_embed_dim,
             )
+            if config.discriminator_type == "diffusion":
+                self.discriminator.diffusion.inference_dtype = self._inference_dtype()
         self._run: OnlineRun | None = None
+        self._analysis = TrainingAnalysis()
+        self._pseudo_seed = None
+        if dataset_meta is not None and config.pseudo_seed_dataset:  # validated against the task before training
+            from lerobot_sd2ail.synthetic import load_pseudo_seed
+
+            self._pseudo_seed = load_pseudo_seed(self)
+
+    def _inference_dtype(self) -> torch.dtype | None:
+        """bfloat16 for the no-grad diffusion passes when asked, or on 'auto' where the device has native bf16."""
+        precision = self.config.disc_inference_precision
+        if precision == "bfloat16" or (precision == "auto" and native_bf16(self.config.device or "cpu")):
+            return torch.bfloat16
+        return None
 
     # ---------------------------------------------------------------- inference
     def normalize_obs(self, obs: Tensor) -> Tensor:
@@ -220,7 +189,8 @@ class SD2AILPolicy(PreTrainedPolicy):
             alpha=self.sac.alpha.item(),
             entropy=-log_pi.mean().item(),
         )
-        return total, self._log(run, metrics)
+        rewards = None if cfg.reward_source == "env" else (reward, agent["env_reward"])
+        return total, self._log(run, metrics, rewards)
 
     def _discriminator_loss(self, run: OnlineRun, x_agent: Tensor, metrics: dict[str, float]) -> Tensor:
         """Weighted BCE on real and pseudo experts (PEDR weights), BCE on agent samples; refresh priorities."""
@@ -262,7 +232,7 @@ class SD2AILPolicy(PreTrainedPolicy):
                 )
             run.tau_conf = syn.tau_conf
             admitted = syn.pseudo_experts
-            run.pseudo.add(admitted)
+            run.pseudo.add(admitted, syn.admitted_info(run.collector.env_steps // self.config.env_steps_per_update))
             run.admitted = int(admitted.shape[0])
             run.last_expert_batch = None
 
@@ -291,6 +261,7 @@ class SD2AILPolicy(PreTrainedPolicy):
         cfg, ctx, meta = self.config, self._context, self._dataset_meta
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
+        tune_allocator()
         if meta is None:
             raise ValueError("sd2ail training needs the expert dataset's metadata (make_policy(..., ds_meta=...))")
         episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
@@ -304,7 +275,14 @@ class SD2AILPolicy(PreTrainedPolicy):
         replay = AgentReplay(cfg.replay_capacity, cfg.obs_dim, cfg.action_dim) if online else None
         pseudo = None
         if cfg.uses_pseudo_experts:
-            pseudo = PrioritizedBuffer(cfg.pseudo_buffer_capacity, x.shape[1], cfg.zeta, cfg.priority_eps, cfg.use_pedr)
+            pseudo = PrioritizedBuffer(
+                cfg.pseudo_buffer_capacity, x.shape[1], cfg.zeta, cfg.priority_eps, cfg.use_pedr, info_dim=2
+            )
+            if self._pseudo_seed is not None:
+                from lerobot_sd2ail.synthetic import to_model_space
+
+                pseudo.add(*to_model_space(self, self._pseudo_seed))
+                logging.info("sd2ail: seeded %d pseudo-experts from %s", len(pseudo), cfg.pseudo_seed_dataset)
         collector = None
         if online:
             collector = Collector(cfg.env_task, cfg.env_task_kwargs, ctx.seed if ctx else None, cfg.ignore_terminations)
@@ -335,8 +313,13 @@ class SD2AILPolicy(PreTrainedPolicy):
             (cfg.use_pseudo_experts, cfg.use_pedr)
         ]
 
-    def _log(self, run: OnlineRun, metrics: dict[str, float]) -> dict[str, float]:
-        """Add run counters to the step's metrics; print a console line every `log_freq` updates."""
+    def _log(
+        self, run: OnlineRun, metrics: dict[str, float], rewards: tuple[Tensor, Tensor] | None = None
+    ) -> dict[str, float]:
+        """Add run counters to the step's metrics; every `log_freq` updates add the analysis metrics and print a line.
+
+        `rewards`: (surrogate, env) reward of the update's agent batch, for reward_env_corr.
+        """
         if run.collector is not None:
             metrics.update(
                 env_steps=run.collector.env_steps,
@@ -352,11 +335,54 @@ class SD2AILPolicy(PreTrainedPolicy):
             rate = (steps - run.log_clock[1]) / max(now - run.log_clock[0], 1e-9)
             run.log_clock = (now, steps)
             metrics["env_steps_per_s"] = rate
-            logging.info("sd2ail %s", " ".join(f"{k}={v:.4g}" for k, v in sorted(metrics.items())))
+            metrics.update(self._analysis.metrics(self, run, rewards))
+            logging.info("sd2ail %s", " ".join(f"{k}={_fmt(v)}" for k, v in sorted(metrics.items())))
         return metrics
+
+    @classmethod
+    def _load_as_safetensor(
+        cls, model: PreTrainedPolicy, model_file: str, map_location: str, strict: bool
+    ) -> PreTrainedPolicy:
+        """Always strict: a corrupted file, non-finite weights or weights of another config are one clear error."""
+        try:
+            state = load_file(model_file, device=map_location)
+        except Exception as e:  # safetensors raises its own error types
+            raise ValueError(f"corrupted sd2ail checkpoint {model_file}: {e}") from e
+        bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        if bad:
+            raise ValueError(f"sd2ail checkpoint {model_file} has non-finite values in {bad[:5]}")
+        expected = model.state_dict()
+        missing, unexpected = sorted(expected.keys() - state.keys()), sorted(state.keys() - expected.keys())
+        shapes = [k for k in expected.keys() & state.keys() if expected[k].shape != state[k].shape]
+        if missing or unexpected or shapes:
+            raise ValueError(
+                f"sd2ail checkpoint {model_file} does not fit its config.json: missing {missing[:5]}, "
+                f"unexpected {unexpected[:5]}, shape mismatch {shapes[:5]}"
+            )
+        model.load_state_dict(state, strict=True)
+        return model
 
     def _save_pretrained(self, save_directory: Path) -> None:
         """Weights and config; inside a lerobot-train checkpoint also the buffers and env state (not uploaded)."""
         super()._save_pretrained(save_directory)
         if self._run is not None and Path(save_directory).name == "pretrained_model":
             save_state(Path(save_directory).parent / STATE_DIR, *self._run.state_dict())
+        from lerobot_sd2ail.hub import write_checkpoint_extras
+
+        write_checkpoint_extras(self, Path(save_directory))
+
+    def generate_model_card(
+        self, dataset_repo_id: str, model_type: str, license: str | None, tags: list[str] | None
+    ) -> ModelCard:
+        """lerobot's push_model_to_hub hook: the card of hub_cards/model_card.md, with no call to huggingface.co."""
+        from lerobot_sd2ail.hub import render_model_card
+
+        return render_model_card(self, dataset_repo_id, license, tags)
+
+    def push_model_to_hub(self, cfg: TrainPipelineConfig, peft_model=None) -> None:
+        """lerobot's push (weights, config, card), then the pseudo-expert export; failures become one-line errors."""
+        from lerobot_sd2ail.hub import hub_errors, push_pseudo_export
+
+        with hub_errors(f"push model {self.config.repo_id}", local=cfg.output_dir):
+            super().push_model_to_hub(cfg, peft_model)
+        push_pseudo_export(self, cfg.output_dir)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,12 +17,30 @@ import mujoco
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+from torch import Tensor
 
 from lerobot_sd2ail.envs import make_task_env, task_spec
+from lerobot_sd2ail.pedr import ExpertReplay, PrioritizedBuffer
+from lerobot_sd2ail.replay import AgentReplay
 
 STATE_DIR = "sd2ail_state"  # beside pretrained_model/ and training_state/; never pushed to the Hub
 STATE_TENSORS = "buffers.safetensors"
 STATE_SCALARS = "state.json"
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
+
+
+def tune_allocator() -> None:
+    """Keep freed activations in glibc's heap instead of returning them to the OS.
+
+    An SD2AIL update allocates and frees ~15 MB of activations; with glibc's defaults that memory is unmapped and
+    page-faulted back in on every call (~3700 faults, ~30% of a diffusion confidence pass on this CPU). No-op off glibc.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    libc.mallopt(_M_MMAP_THRESHOLD, 32 * 2**20)  # blocks below 32 MiB come from the heap, not mmap
+    libc.mallopt(_M_TRIM_THRESHOLD, 512 * 2**20)  # keep up to 512 MiB of free heap before trimming
 
 
 @dataclass
@@ -190,6 +211,61 @@ class Collector:
         while not isinstance(env, gym.wrappers.TimeLimit):
             env = env.env
         return env
+
+
+@dataclass
+class OnlineRun:
+    """Everything an online run owns besides the weights: buffers, the env and counters (all resumable)."""
+
+    experts: ExpertReplay
+    replay: AgentReplay | None
+    pseudo: PrioritizedBuffer | None
+    collector: Collector | None
+    signals: SignalCheckpointer | None
+    rng_state: Tensor  # the policy's own torch RNG stream (lerobot's dataloader draws from the global one)
+    updates: int = 0
+    tau_conf: float = 1.0
+    admitted: int = 0
+    last_expert_batch: Tensor | None = None
+    did_update: bool = False
+    log_clock: tuple[float, int] = (0.0, 0)
+
+    def state_dict(self) -> tuple[dict[str, Tensor], dict]:
+        tensors, scalars = self.experts.state_dict()
+        for part in (self.replay, self.collector):
+            if part is not None:
+                t, s = part.state_dict()
+                tensors.update(t)
+                scalars.update(s)
+        if self.pseudo is not None:
+            t, s = self.pseudo.state_dict("pseudo")
+            tensors.update(t)
+            scalars.update(s)
+        scalars.update({"updates": self.updates, "tau_conf": self.tau_conf, "admitted": self.admitted})
+        tensors["rng_state"] = self.rng_state.clone()
+        return tensors, scalars
+
+    def load_state_dict(self, tensors: dict[str, Tensor], scalars: dict) -> None:
+        self.experts.load_state_dict(tensors, scalars)
+        for part in (self.replay, self.collector):
+            if part is not None:
+                part.load_state_dict(tensors, scalars)
+        if self.pseudo is not None:
+            self.pseudo.load_state_dict("pseudo", tensors, scalars)
+        self.updates, self.tau_conf = int(scalars["updates"]), float(scalars["tau_conf"])
+        self.admitted = int(scalars["admitted"])
+        self.rng_state = tensors["rng_state"].clone()
+
+    @contextmanager
+    def own_rng(self) -> Iterator[None]:
+        """Run a block on this run's RNG stream, leaving the global torch RNG untouched."""
+        outer = torch.get_rng_state()
+        torch.set_rng_state(self.rng_state)
+        try:
+            yield
+        finally:
+            self.rng_state = torch.get_rng_state()
+            torch.set_rng_state(outer)
 
 
 def save_state(directory: Path, tensors: dict[str, torch.Tensor], scalars: dict) -> None:

@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
 
 class SumTree:
-    """Complete binary trees of sums and minima over `capacity` leaves; batched O(B log N) update and search."""
+    """Complete binary trees of sums and minima over `capacity` leaves; batched O(B log N) update and search.
+
+    Stored as float64 numpy arrays: a batch touches a few hundred nodes per level, where numpy's per-call cost is a
+    fraction of torch's. Indices and values come in and go out as torch tensors.
+    """
 
     def __init__(self, capacity: int):
-        self.size = 2
+        self.size, self.depth = 2, 1
         while self.size < capacity:
-            self.size *= 2
-        self.sums = torch.zeros(2 * self.size, dtype=torch.float64)
-        self.mins = torch.full((2 * self.size,), float("inf"), dtype=torch.float64)
+            self.size, self.depth = 2 * self.size, self.depth + 1
+        self.sums = np.zeros(2 * self.size)
+        self.mins = np.full(2 * self.size, np.inf)
 
     @property
     def total(self) -> float:
@@ -25,33 +30,30 @@ class SumTree:
         return float(self.mins[1])
 
     def leaves(self, idx: Tensor) -> Tensor:
-        return self.sums[idx + self.size]
+        return torch.from_numpy(self.sums[idx.cpu().numpy() + self.size])
 
     def update(self, idx: Tensor, values: Tensor) -> None:
         """Set leaves `idx` to `values` (last write wins for repeated indices) and refresh their ancestors."""
-        nodes = idx.long() + self.size
-        self.sums[nodes] = values.double()
-        self.mins[nodes] = values.double()
-        nodes = torch.unique(nodes // 2)
-        while nodes[0] >= 1:
-            self.sums[nodes] = self.sums[2 * nodes] + self.sums[2 * nodes + 1]
-            self.mins[nodes] = torch.minimum(self.mins[2 * nodes], self.mins[2 * nodes + 1])
-            if nodes[0] == 1:
-                break
-            nodes = torch.unique(nodes // 2)
+        nodes = idx.cpu().numpy().astype(np.int64) + self.size
+        values = values.detach().double().cpu().numpy()
+        self.sums[nodes] = values
+        self.mins[nodes] = values
+        for _ in range(self.depth):  # parents recomputed from their children; repeated nodes get the same value
+            nodes = nodes // 2
+            left, right = 2 * nodes, 2 * nodes + 1
+            self.sums[nodes] = self.sums[left] + self.sums[right]
+            self.mins[nodes] = np.minimum(self.mins[left], self.mins[right])
 
     def find(self, mass: Tensor) -> Tensor:
         """Leaf index i with prefix_sum(i) <= mass < prefix_sum(i + 1), for each entry of `mass`."""
-        nodes = torch.ones_like(mass, dtype=torch.long)
-        mass = mass.double().clone()
-        while True:
-            if nodes[0] >= self.size:
-                return nodes - self.size
-            left = 2 * nodes
-            left_sum = self.sums[left]
+        mass = mass.double().cpu().numpy().copy()
+        nodes = np.ones(mass.shape[0], dtype=np.int64)
+        for _ in range(self.depth):
+            left_sum = self.sums[2 * nodes]
             go_right = mass >= left_sum
-            mass = torch.where(go_right, mass - left_sum, mass)
-            nodes = torch.where(go_right, left + 1, left)
+            mass -= np.where(go_right, left_sum, 0.0)
+            nodes = 2 * nodes + go_right
+        return torch.from_numpy(nodes - self.size)
 
 
 class PrioritizedBuffer:
@@ -59,11 +61,15 @@ class PrioritizedBuffer:
 
     Priority p_i = min(|1 - D_i| + eps, 1); P(i) = p_i^zeta / sum_k p_k^zeta; w_i = (N P(i))^-eta / max_j w_j.
     New samples get the current max priority. `prioritized=False` gives uniform sampling and unit weights.
+    `info_dim` float64 columns ride along with each sample unsampled (the pseudo buffer: confidence, generation step).
     """
 
-    def __init__(self, capacity: int, dim: int, zeta: float, priority_eps: float, prioritized: bool = True):
+    def __init__(
+        self, capacity: int, dim: int, zeta: float, priority_eps: float, prioritized: bool = True, info_dim: int = 0
+    ):
         self.capacity = capacity
         self.data = torch.zeros(capacity, dim)
+        self.info = torch.zeros(capacity, info_dim, dtype=torch.float64)
         self.zeta = zeta
         self.priority_eps = priority_eps
         self.prioritized = prioritized
@@ -75,14 +81,16 @@ class PrioritizedBuffer:
     def __len__(self) -> int:
         return self.count
 
-    def add(self, x: Tensor) -> None:
-        """Append rows of `x`, overwriting the oldest when full."""
+    def add(self, x: Tensor, info: Tensor | None = None) -> None:
+        """Append rows of `x` (and their `info` rows), overwriting the oldest when full."""
         x = x[-self.capacity :]
         n = x.shape[0]
         if n == 0:
             return
         idx = (self.pos + torch.arange(n)) % self.capacity
         self.data[idx] = x.detach().to(self.data)
+        if info is not None:
+            self.info[idx] = info[-self.capacity :].detach().to(self.info)
         self.tree.update(idx, torch.full((n,), self.max_priority**self.zeta))
         self.pos = int((self.pos + n) % self.capacity)
         self.count = min(self.count + n, self.capacity)
@@ -124,12 +132,16 @@ class PrioritizedBuffer:
             f"{prefix}.data": self.data[: self.count].clone(),
             f"{prefix}.priority": self.tree.leaves(torch.arange(self.count)).clone(),
         }
+        if self.info.shape[1]:
+            tensors[f"{prefix}.info"] = self.info[: self.count].clone()
         scalars = {f"{prefix}.count": self.count, f"{prefix}.pos": self.pos, f"{prefix}.max_priority": self.max_priority}
         return tensors, scalars
 
     def load_state_dict(self, prefix: str, tensors: dict[str, Tensor], scalars: dict) -> None:
         count = int(scalars[f"{prefix}.count"])
         self.data[:count] = tensors[f"{prefix}.data"]
+        if f"{prefix}.info" in tensors:
+            self.info[:count] = tensors[f"{prefix}.info"]
         self.tree = SumTree(self.capacity)
         if count:
             self.tree.update(torch.arange(count), tensors[f"{prefix}.priority"])

@@ -26,6 +26,11 @@ class Synthesis:
     def pseudo_experts(self) -> Tensor:
         return self.samples[self.admitted]
 
+    def admitted_info(self, step: int) -> Tensor:
+        """(confidence D, generating training step) of each admitted sample: the pseudo buffer's info columns."""
+        confidence = self.confidence[self.admitted].double().cpu()
+        return torch.stack([confidence, torch.full_like(confidence, float(step))], dim=1)
+
 
 @torch.no_grad()
 def synthesize(

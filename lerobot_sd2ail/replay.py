@@ -12,12 +12,12 @@ class AgentReplay:
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int):
         self.capacity = capacity
-        self.storage = {
-            "obs": torch.zeros(capacity, obs_dim),
-            "action": torch.zeros(capacity, action_dim),
-            "env_reward": torch.zeros(capacity),
-            "next_obs": torch.zeros(capacity, obs_dim),
-            "terminated": torch.zeros(capacity),
+        self.storage = {  # uninitialised: only the first `count` rows are ever read, so memory grows as it fills
+            "obs": torch.empty(capacity, obs_dim),
+            "action": torch.empty(capacity, action_dim),
+            "env_reward": torch.empty(capacity),
+            "next_obs": torch.empty(capacity, obs_dim),
+            "terminated": torch.empty(capacity),
         }
         self._numpy = {k: v.numpy() for k, v in self.storage.items()}  # shared memory, cheap single writes
         self.count = 0

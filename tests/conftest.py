@@ -1,19 +1,54 @@
-"""Test setup: offline Hugging Face Hub, headless MuJoCo, one torch thread."""
+"""Test setup: offline Hugging Face Hub, headless MuJoCo, one torch thread, no internet (netguard), a Hub emulator."""
 
+import atexit
 import os
+import sys
+import tempfile
 
 os.environ["HF_HUB_OFFLINE"] = "1"  # before huggingface_hub is imported: a missing local file fails loudly
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ["HF_HUB_DISABLE_TELEMETRY"] = "1"
+_NETGUARD = os.path.join(os.path.dirname(__file__), "netguard")
+NETGUARD_LOG = tempfile.mkstemp(prefix="sd2ail-netguard-", suffix=".log")[1]
+atexit.register(os.remove, NETGUARD_LOG)
+os.environ["SD2AIL_NETGUARD_LOG"] = NETGUARD_LOG  # every process the tests start guards its sockets (sitecustomize)
+os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (_NETGUARD, os.environ.get("PYTHONPATH")) if p)
+sys.path.insert(0, _NETGUARD)
+import sitecustomize as netguard  # noqa: E402  (this process started before PYTHONPATH named it)
+
+netguard.install()
 
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
+from collections.abc import Iterator  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
+from hub_emulator import HubEmulator  # noqa: E402
 
 DEMO_REPO_ID = "test/hopper_demos"
+
+
+@pytest.fixture(autouse=True)
+def no_internet() -> Iterator[None]:
+    """Fail the test if it, or any process it started, tried to resolve or reach a non-loopback address."""
+    before = os.path.getsize(NETGUARD_LOG)
+    yield
+    with open(NETGUARD_LOG) as f:
+        f.seek(before)
+        attempts = f.read()
+    if attempts:
+        pytest.fail(f"the test tried to reach the network:\n{attempts}", pytrace=False)
+
+
+@pytest.fixture(scope="session")
+def hub() -> Iterator[HubEmulator]:
+    """An in-memory Hub on 127.0.0.1 (random port) shared by the session's Hub tests."""
+    emulator = HubEmulator().start()
+    yield emulator
+    emulator.stop()
 
 
 @pytest.fixture(scope="session")

@@ -8,6 +8,7 @@ import torch
 from conftest import DEMO_REPO_ID
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
+from safetensors.torch import load_file, save_file
 
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.diffusion import GaussianDiffusion, Mish
@@ -19,9 +20,10 @@ from lerobot_sd2ail.pseudo_experts import synthesize
 
 def make(hopper_demos, **overrides) -> SD2AILPolicy:
     meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
-    config = SD2AILConfig(device="cpu", warmup_steps=20, agent_batch_size=32, expert_batch_size=8,
-                          num_generated_per_update=32, replay_capacity=1000, disc_hidden_dim=32,
-                          actor_hidden_dims=[32, 32], critic_hidden_dims=[32, 32], **overrides)
+    settings = dict(device="cpu", warmup_steps=20, agent_batch_size=32, expert_batch_size=8,
+                    num_generated_per_update=32, replay_capacity=1000, disc_hidden_dim=32,
+                    actor_hidden_dims=[32, 32], critic_hidden_dims=[32, 32])
+    config = SD2AILConfig(**{**settings, **overrides})
     return make_policy(config, ds_meta=meta)
 
 
@@ -290,3 +292,52 @@ def test_image_only_dataset_is_a_clear_error():
     )
     with pytest.raises(ValueError, match=r"needs a state observation 'observation.state'.*image-only"):
         SD2AILPolicy(config)
+
+
+def test_noise_predictor_time_table_equals_the_concatenated_input():
+    torch.manual_seed(0)
+    diff = GaussianDiffusion(5, slice(3, 5), steps=6, hidden_dim=16)
+    model, x, t = diff.eps_model, torch.randn(9, 5), torch.randint(0, 6, (9,))
+    naive = model.mid(torch.cat([x, model.time_mlp(t)], dim=-1))  # eps_phi([x_t; temb(t)])
+    assert torch.allclose(model(x, t), naive, atol=1e-6)
+    assert torch.allclose(model(x, 4), model.mid(torch.cat([x, model.time_mlp(torch.full((9,), 4))], -1)), atol=1e-6)
+
+
+def test_bf16_inference_matches_float32_within_estimator_noise():
+    torch.manual_seed(0)
+    diff = GaussianDiffusion(14, slice(11, 14), steps=10, hidden_dim=64)
+    x0 = torch.randn(256, 14)
+    with torch.no_grad():
+        torch.manual_seed(1)
+        d32 = diff.confidence(x0)
+        diff.inference_dtype = torch.bfloat16
+        torch.manual_seed(1)
+        d16 = diff.confidence(x0)
+        samples = diff.sample(64)
+    assert d16.dtype == torch.float32 and (d16 - d32).abs().max() < 5e-3
+    assert samples.dtype == torch.float32 and samples[:, 11:].abs().max() <= 3.0
+
+
+def test_corrupted_or_mismatched_checkpoints_fail_clearly(hopper_demos, tmp_path):
+    policy = make(hopper_demos)
+    policy.save_pretrained(tmp_path / "good")
+    weights = tmp_path / "good" / "model.safetensors"
+    for name, damage in [("truncated", lambda b: b[: len(b) // 2]), ("garbage", lambda b: b"\x00" * 64)]:
+        bad = tmp_path / name
+        bad.mkdir()
+        (bad / "config.json").write_bytes((tmp_path / "good" / "config.json").read_bytes())
+        (bad / "model.safetensors").write_bytes(damage(weights.read_bytes()))
+        with pytest.raises(ValueError, match="corrupted sd2ail checkpoint"):
+            SD2AILPolicy.from_pretrained(bad)
+    state = load_file(str(weights))
+    state["sac.log_alpha"] = torch.tensor(float("nan"))
+    (tmp_path / "nan").mkdir()
+    (tmp_path / "nan" / "config.json").write_bytes((tmp_path / "good" / "config.json").read_bytes())
+    save_file(state, str(tmp_path / "nan" / "model.safetensors"))
+    with pytest.raises(ValueError, match=r"non-finite values in \['sac.log_alpha'\]"):
+        SD2AILPolicy.from_pretrained(tmp_path / "nan")
+    make(hopper_demos, disc_hidden_dim=48).save_pretrained(tmp_path / "wide")
+    (tmp_path / "wide" / "config.json").write_bytes((tmp_path / "good" / "config.json").read_bytes())
+    with pytest.raises(ValueError, match="does not fit its config.json: .*shape mismatch"):
+        SD2AILPolicy.from_pretrained(tmp_path / "wide")
+    assert weights.is_file() and SD2AILPolicy.from_pretrained(tmp_path / "good") is not None

@@ -2,8 +2,10 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -103,3 +105,23 @@ def test_clear_errors_before_training(hopper_demos, tmp_path: Path, extra: list[
                 check=False)
     assert out.returncode != 0 and message in out.stdout + out.stderr
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_sigterm_writes_a_checkpoint_then_the_run_resumes(hopper_demos, tmp_path: Path):
+    out, log = tmp_path / "run", tmp_path / "log.txt"
+    args = [*TINY, *data_args(hopper_demos), "--steps=100000", "--save_freq=100000", f"--output_dir={out}"]
+    with log.open("w") as sink:
+        proc = subprocess.Popen([str(BIN / "lerobot-train"), *args], env=ENV, stdout=sink, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 600
+        while "pseudo_buffer=" not in log.read_text():  # the policy's metrics line: updates are running
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 128 + signal.SIGTERM, log.read_text()[-3000:]
+    last = (out / "checkpoints" / "last").resolve()
+    step = int(last.name)
+    assert 0 < step < 100000 and f"checkpoints/{last.name} before exiting" in log.read_text()
+    assert (last / "training_state").is_dir() and (last / "pretrained_model" / "model.safetensors").is_file()
+    assert json.loads((last / "sd2ail_state" / "state.json").read_text())["env.steps"] == step
+    train([f"--config_path={last / 'pretrained_model' / 'train_config.json'}", "--resume=true", f"--steps={step + 20}"])
+    assert int((out / "checkpoints" / "last").resolve().name) == step + 20

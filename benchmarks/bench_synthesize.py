@@ -1,0 +1,125 @@
+"""Synthesis benchmark: admitted pseudo-expert samples per minute of `lerobot-sd2ail synthesize` on Hopper-v5 at the
+default discriminator width (256), one torch thread. Target (issue 5): >= 200k admitted samples per minute.
+
+Unless --policy.path names a checkpoint, a short real SD2AIL run makes one (lerobot-train with
+configs/sd2ail_hopper.json on data/hopper_scripted, kept in outputs/bench_synthesize/ and reused). Then:
+1. in-process, per candidate batch size: the sampling + D > tau filter rate of `synthetic.sample_checkpoint`;
+2. the end-to-end `lerobot-sd2ail synthesize` command (start-up, sampling, writing the LeRobotDataset), timed.
+Prints a table and writes a JSON.
+
+usage: python benchmarks/bench_synthesize.py [--policy.path DIR] [--num-samples 20000] [--out FILE]
+Run it on a quiet machine: other processes on these 2 vCPUs slow every number here by up to 2x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+BIN = Path(sys.executable).parent
+RUN_DIR = Path("outputs/bench_synthesize/run")
+TRAIN = ["--config_path=configs/sd2ail_hopper.json", "--dataset.repo_id=local/hopper_scripted",
+         "--dataset.root=data/hopper_scripted", "--policy.warmup_steps=1000", "--steps=3000", "--eval_freq=0",
+         "--save_freq=3000", "--policy.log_freq=1000", "--log_freq=1000"]
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def checkpoint(path: Path | None) -> Path:
+    """The checkpoint to sample from: the one given, or a short real SD2AIL run's last checkpoint (made once)."""
+    if path is not None:
+        return path
+    last = RUN_DIR / "checkpoints" / "last" / "pretrained_model"
+    if not last.is_dir():
+        print(f"training a default-width SD2AIL checkpoint into {RUN_DIR} (once) ...", flush=True)
+        out = subprocess.run([str(BIN / "lerobot-train"), *TRAIN, f"--output_dir={RUN_DIR}"], env=ENV,
+                             capture_output=True, text=True)
+        if out.returncode != 0:
+            raise RuntimeError(out.stdout[-2000:] + out.stderr[-3000:])
+    return last
+
+
+def sampling_rate(path: Path, batch_size: int, samples: int, precision: str | None) -> dict[str, float]:
+    """Admitted samples and candidates per minute of sample_checkpoint (sampling + all-T confidence + filter)."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_sd2ail.hub import read_summary
+    from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+    from lerobot_sd2ail.synthetic import sample_checkpoint
+
+    config = PreTrainedConfig.from_pretrained(path)
+    if precision is not None:
+        config.disc_inference_precision = precision
+    policy = SD2AILPolicy.from_pretrained(path, config=config)
+    tau = read_summary(path)["tau"]
+    torch.manual_seed(0)
+    sample_checkpoint(policy, batch_size, tau, 0, batch_size, progress=False)  # warm-up
+    start = time.perf_counter()
+    data, candidates = sample_checkpoint(policy, samples, tau, 0, batch_size, progress=False)
+    seconds = time.perf_counter() - start
+    return {"batch_size": batch_size, "precision": precision or config.disc_inference_precision, "seconds": seconds,
+            "admitted_per_min": len(data) / seconds * 60, "candidates_per_min": candidates / seconds * 60,
+            "admission_rate": len(data) / candidates, "tau": tau}
+
+
+def end_to_end(path: Path, samples: int) -> dict[str, float | str]:
+    """Wall time of the real command, writing a LeRobotDataset of `samples` admitted frames."""
+    with tempfile.TemporaryDirectory() as tmp:
+        command = [str(BIN / "lerobot-sd2ail"), "synthesize", f"--policy.path={path}", "--num-samples", str(samples),
+                   "--repo-id", "local/bench-synthesize", "--root", f"{tmp}/synth"]
+        start = time.perf_counter()
+        out = subprocess.run(command, env=ENV, capture_output=True, text=True)
+        seconds = time.perf_counter() - start
+        if out.returncode != 0:
+            raise RuntimeError(out.stderr[-3000:])
+    command[command.index("--root") + 1] = "<new folder>"
+    return {"command": " ".join(command), "seconds": seconds, "admitted_per_min": samples / seconds * 60,
+            "report": out.stdout.strip().splitlines()[-1]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy.path", dest="policy_path", type=Path, help="SD2AIL checkpoint (default: train one)")
+    parser.add_argument("--num-samples", type=int, default=20_000, help="admitted samples per measurement")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/synthesize.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    path = checkpoint(args.policy_path)
+    config = json.loads((path / "config.json").read_text())
+    precisions = [None] + (["float32"] if "disc_inference_precision" in config else [])
+    rates = [sampling_rate(path, batch, args.num_samples, precision)
+             for precision in precisions for batch in (256, 1024)]
+    torch.set_num_threads(2)  # `synthesize --threads 2`: a standalone command may use both cores of this machine
+    two_threads = {**sampling_rate(path, 1024, args.num_samples, None), "threads": 2}
+    torch.set_num_threads(1)
+    print(f"checkpoint {path}: disc_hidden_dim={config['disc_hidden_dim']}, T={config['diffusion_steps']}, "
+          f"tau={rates[0]['tau']:.4f}; 1 torch thread; load average {os.getloadavg()[0]:.2f}")
+    print(f"{'precision':>10} {'batch':>6} {'admitted/min':>13} {'candidates/min':>15} {'admitted':>9}")
+    for r in rates:
+        print(f"{r['precision']:>10} {r['batch_size']:>6} {r['admitted_per_min']:>13,.0f} "
+              f"{r['candidates_per_min']:>15,.0f} {r['admission_rate']:>9.1%}")
+    print(f"{two_threads['precision']:>10} {1024:>6} {two_threads['admitted_per_min']:>13,.0f} "
+          f"{two_threads['candidates_per_min']:>15,.0f} {two_threads['admission_rate']:>9.1%}  (2 torch threads)")
+    e2e = end_to_end(path, args.num_samples)
+    print(f"end to end: {e2e['command']}\n  {e2e['seconds']:.1f} s for {args.num_samples} samples = "
+          f"{e2e['admitted_per_min']:,.0f} admitted/min (start-up and dataset writing included)")
+    report = {"benchmark": "synthesize", "target_admitted_per_min": 200_000, "checkpoint": str(path),
+              "disc_hidden_dim": config["disc_hidden_dim"], "diffusion_steps": config["diffusion_steps"],
+              "torch_threads": 1, "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+              "load_average_1min": os.getloadavg()[0], "sampling": rates, "sampling_2_threads": two_threads,
+              "end_to_end": e2e}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

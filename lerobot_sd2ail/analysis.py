@@ -1,0 +1,129 @@
+"""The paper's analyses and reporting protocols: Fréchet distance, Pearson correlation, paper and final returns."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+    from lerobot_sd2ail.online import OnlineRun
+
+SMOOTH_WINDOW = 4  # the reference's plot script: edge-padded 4-point moving average of each seed's curve
+FINAL_EVALS = 5  # final-return protocol: mean of the last 5 evaluations
+PSEUDO_SAMPLE = 10_000  # fd_pseudo_real uses the most recently admitted pseudo-experts (the current generator)
+
+ArrayLike = np.ndarray | Tensor | Sequence[float]
+
+
+def _array(x: ArrayLike) -> np.ndarray:
+    return (x.detach().double().cpu().numpy() if isinstance(x, Tensor) else np.asarray(x, dtype=np.float64))
+
+
+def psd_sqrt(m: np.ndarray) -> np.ndarray:
+    """Square root of a symmetric positive semi-definite matrix (eigh; round-off negatives clamped to 0)."""
+    values, vectors = np.linalg.eigh((m + m.T) / 2)
+    return (vectors * np.sqrt(np.clip(values, 0.0, None))) @ vectors.T
+
+
+def gaussian_stats(x: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and (unbiased) covariance of samples `x` of shape (n, d), n >= 2."""
+    x = _array(x)
+    if x.ndim != 2 or x.shape[0] < 2:
+        raise ValueError(f"need samples of shape (n >= 2, d), got {x.shape}")
+    return x.mean(axis=0), np.atleast_2d(np.cov(x, rowvar=False))
+
+
+def frechet_distance_gaussians(mu1: np.ndarray, cov1: np.ndarray, mu2: np.ndarray, cov2: np.ndarray) -> float:
+    """||mu1 - mu2||^2 + tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2) between N(mu1, S1) and N(mu2, S2)."""
+    if mu1.shape != mu2.shape or cov1.shape != cov2.shape:
+        raise ValueError(f"dims differ: {mu1.shape} vs {mu2.shape}")
+    root1 = psd_sqrt(cov1)
+    cross = np.sqrt(np.clip(np.linalg.eigvalsh(root1 @ cov2 @ root1), 0.0, None)).sum()
+    return float(((mu1 - mu2) ** 2).sum() + np.trace(cov1) + np.trace(cov2) - 2.0 * cross)
+
+
+def frechet_distance(x: ArrayLike, y: ArrayLike) -> float:
+    """Fréchet distance between Gaussians fitted to two sample sets of shape (n, d) and (m, d)."""
+    return frechet_distance_gaussians(*gaussian_stats(x), *gaussian_stats(y))
+
+
+def pearson(x: ArrayLike, y: ArrayLike) -> float:
+    """Pearson correlation of two equal-length vectors (nan if either is constant)."""
+    x, y = _array(x).ravel(), _array(y).ravel()
+    if x.shape != y.shape or x.size < 2:
+        raise ValueError(f"need two vectors of the same length >= 2, got {x.shape} and {y.shape}")
+    dx, dy = x - x.mean(), y - y.mean()
+    denom = np.sqrt((dx * dx).sum() * (dy * dy).sum())
+    return float((dx * dy).sum() / denom) if denom > 0 else float("nan")
+
+
+def smooth(curve: ArrayLike, window: int = SMOOTH_WINDOW) -> np.ndarray:
+    """Moving average with edge padding (window // 2 - 1 before, window // 2 after): same length as `curve`."""
+    c = _array(curve)
+    padded = np.pad(c, (window // 2 - 1, window // 2), mode="edge")
+    return np.convolve(padded, np.ones(window) / window, mode="valid")
+
+
+def _curves(curves: ArrayLike) -> np.ndarray:
+    c = _array(curves)
+    if c.ndim != 2 or c.size == 0:
+        raise ValueError(f"need returns of shape (seeds, evaluations), got {c.shape}")
+    return c
+
+
+def paper_protocol(curves: ArrayLike) -> tuple[float, float]:
+    """(max over evaluations of the seed mean of 4-point-smoothed curves, seed std there) for (seeds, evals)."""
+    smoothed = np.stack([smooth(c) for c in _curves(curves)])
+    mean = smoothed.mean(axis=0)
+    best = int(np.argmax(mean))
+    return float(mean[best]), float(smoothed[:, best].std())
+
+
+def final_protocol(curves: ArrayLike, last: int = FINAL_EVALS) -> tuple[float, float]:
+    """(seed mean, seed std) of each seed's mean over its last `last` evaluations (all, if fewer)."""
+    per_seed = _curves(curves)[:, -last:].mean(axis=1)
+    return float(per_seed.mean()), float(per_seed.std())
+
+
+def fraction(value: float, expert_return: float) -> float:
+    """`value` as a fraction of the expert return (nan for an expert return of 0)."""
+    return value / expert_return if expert_return else float("nan")
+
+
+class TrainingAnalysis:
+    """Analysis metrics of a training run, computed on log steps only; the real-expert statistics are cached."""
+
+    def __init__(self) -> None:
+        self._real: tuple[np.ndarray, np.ndarray] | None = None
+        self._fd_random: float | None = None
+
+    def metrics(self, policy: SD2AILPolicy, run: OnlineRun, rewards: tuple[Tensor, Tensor] | None) -> dict[str, float]:
+        """fd_pseudo_real, fd_random_real (once, cached) and reward_env_corr, where the run has what they need.
+
+        fd_pseudo_real: the last PSEUDO_SAMPLE admitted pseudo-experts vs all real expert frames; fd_random_real: the
+        uniformly random warm-up transitions of the agent replay vs the same. Samples are in the model's space
+        (observations normalised by the expert statistics, actions in [-1, 1]). `rewards`: (surrogate reward, true
+        env reward) of the update's agent batch.
+        """
+        out: dict[str, float] = {}
+        if self._real is None:
+            self._real = gaussian_stats(torch.cat([b.data[: b.count] for b in run.experts.buffers]))
+        if run.pseudo is not None and len(run.pseudo) >= 2:
+            recent = (run.pseudo.pos - 1 - torch.arange(min(len(run.pseudo), PSEUDO_SAMPLE))) % run.pseudo.capacity
+            out["fd_pseudo_real"] = frechet_distance_gaussians(*gaussian_stats(run.pseudo.data[recent]), *self._real)
+        if self._fd_random is None and run.replay is not None and run.collector is not None:
+            warmup, written = policy.config.warmup_steps, run.collector.env_steps
+            if 2 <= warmup <= written <= run.replay.capacity:  # rows [0, warmup) still hold the random transitions
+                obs = policy.normalize_obs(run.replay.storage["obs"][:warmup].to(policy.obs_mean))
+                random = torch.cat([obs.cpu(), run.replay.storage["action"][:warmup]], dim=-1)
+                self._fd_random = frechet_distance_gaussians(*gaussian_stats(random), *self._real)
+        if self._fd_random is not None:
+            out["fd_random_real"] = self._fd_random
+        if rewards is not None:
+            out["reward_env_corr"] = pearson(*rewards)
+        return out

@@ -1,0 +1,367 @@
+"""`lerobot-sd2ail bench`: tasks x trajectories x variants (x T) x seeds, each a real, resumable lerobot-train run.
+
+Layout of `--out`: `runs/<task>/traj<n>/<variant>[_T<t>]/seed<s>/` holds `run.json` (argv, status), `train.log` (every
+attempt's lerobot-train output, appended) and `train/` (lerobot-train's output_dir). Evaluations and analysis metrics
+are read back from `train.log`: lerobot-train reports evaluations only on its console (and wandb).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import fcntl
+import json
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot_sd2ail.datasets import METADATA_PATH, DatasetValidationError
+
+TASKS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5", "ant": "Ant-v5"}
+VARIANTS: dict[str, tuple[str, list[str]]] = {  # name -> (table label, lerobot-train switches)
+    "sd2ail": ("SD2AIL", []),
+    "diffail": ("DiffAIL", ["--policy.use_pseudo_experts=false", "--policy.use_pedr=false"]),
+    "pseudo-only": ("pseudo-only", ["--policy.use_pedr=false"]),
+    "pedr-only": ("PEDR-only", ["--policy.use_pseudo_experts=false"]),
+    "gail": ("GAIL (MLP D)", ["--policy.discriminator_type=mlp", "--policy.use_pedr=false"]),
+    "bc": ("BC", ["--policy.behavior_cloning=true"]),
+}
+DIFFUSION_VARIANTS = ("sd2ail", "diffail", "pseudo-only", "pedr-only")  # the T axis applies to these only
+ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr")
+OWN_FLAGS = ("--config_path", "--resume", "--output_dir", "--steps", "--eval_freq", "--save_freq", "--seed",
+             "--dataset.")  # lerobot-train options the bench sets itself
+RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE = "run.json", "train.log", "train", ".lock"
+RESUME_CONFIG = "checkpoints/last/pretrained_model/train_config.json"
+POLL_S = 0.5
+
+_EVAL = re.compile(r"Eval policy at step (\d+)")
+_EPISODES = re.compile(r"Suite per_task aggregated: .*?'sum_rewards': \[([^\]]*)\]")
+_OVERALL = re.compile(r"Suite overall aggregated: \{'avg_sum_reward': ([^,]+),.*?'n_episodes': (\d+)")
+_METRICS = re.compile(r"(?:^|\s)sd2ail ((?:\w+=\S+ ?)+)")
+
+
+class BenchError(DatasetValidationError):
+    """A bad bench input (task, dataset, variant, arguments); `lerobot-sd2ail` prints it as one line, exit 2."""
+
+
+@dataclass(frozen=True)
+class Run:
+    task: str
+    trajectories: int
+    variant: str
+    seed: int
+    diffusion_steps: int | None = None  # None: the preset's T (and the only choice for variants without diffusion)
+
+    @property
+    def key(self) -> str:
+        t = f"_T{self.diffusion_steps}" if self.diffusion_steps is not None else ""
+        return f"{self.task}/traj{self.trajectories}/{self.variant}{t}/seed{self.seed}"
+
+    @property
+    def label(self) -> str:
+        t = f" (T={self.diffusion_steps})" if self.diffusion_steps is not None else ""
+        return VARIANTS[self.variant][0] + t
+
+
+@dataclass
+class Expert:
+    root: Path
+    repo_id: str
+    episodes: int
+    returns: list[float]
+
+    @property
+    def mean_return(self) -> float:
+        return sum(self.returns) / len(self.returns)
+
+
+def load_expert(task: str, root: Path, trajectories: int) -> Expert:
+    """Check that `root` is a recorded expert dataset of `task` with >= `trajectories` episodes and their returns."""
+    info_path, meta_path = root / "meta" / "info.json", root / METADATA_PATH
+    if not info_path.is_file():
+        raise BenchError(f"no LeRobotDataset at {root} (task '{task}'): missing meta/info.json")
+    if not meta_path.is_file():
+        raise BenchError(f"dataset {root} has no {METADATA_PATH} (record it with `lerobot-sd2ail record`)")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("task") != TASKS[task]:
+        raise BenchError(f"dataset {root} is of {meta.get('task')}, not {TASKS[task]} (task '{task}')")
+    returns = meta.get("episode_returns") or []
+    episodes = int(json.loads(info_path.read_text())["total_episodes"])
+    if len(returns) != episodes:
+        raise BenchError(f"dataset {root} records {len(returns)} episode returns for {episodes} episodes")
+    if episodes < trajectories:
+        raise BenchError(f"dataset {root} has {episodes} episodes, fewer than the {trajectories} trajectories "
+                         "asked for")
+    return Expert(root, f"local/{root.name}", episodes, [float(r) for r in returns])
+
+
+@dataclass
+class Bench:
+    """The planned runs and how to start, resume and read each of them."""
+
+    out: Path
+    runs: list[Run]
+    experts: dict[str, Expert]
+    presets: dict[str, Path]
+    steps: int | None = None  # None: the preset's
+    eval_freq: int | None = None
+    save_freq: int | None = None
+    train_args: list[str] = field(default_factory=list)  # forwarded to every lerobot-train call
+
+    def run_dir(self, run: Run) -> Path:
+        return self.out / "runs" / run.key
+
+    def schedule(self, run: Run) -> tuple[int, int]:
+        """(steps, eval_freq) of a run."""
+        preset = json.loads(self.presets[run.task].read_text())
+        return self.steps or int(preset["steps"]), self.eval_freq or int(preset["eval_freq"])
+
+    def command(self, run: Run) -> list[str]:
+        """The lerobot-train argv that starts `run` from scratch."""
+        expert = self.experts[run.task]
+        steps, eval_freq = self.schedule(run)
+        episodes = ",".join(str(i) for i in range(run.trajectories))
+        argv = [_lerobot_train(), f"--config_path={self.presets[run.task]}", f"--dataset.repo_id={expert.repo_id}",
+                f"--dataset.root={expert.root}", f"--dataset.episodes=[{episodes}]", f"--seed={run.seed}",
+                f"--steps={steps}", f"--eval_freq={eval_freq}", f"--output_dir={self.run_dir(run) / TRAIN_DIR}"]
+        argv += [f"--save_freq={self.save_freq}"] if self.save_freq else []
+        argv += VARIANTS[run.variant][1]
+        argv += [f"--policy.diffusion_steps={run.diffusion_steps}"] if run.diffusion_steps is not None else []
+        return argv + self.train_args
+
+    def record(self, run: Run) -> dict:
+        path = self.run_dir(run) / RUN_FILE
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def state(self, run: Run) -> str:
+        """'done', 'resume' (a checkpoint exists) or 'fresh'; a run made with other arguments is an error."""
+        record = self.record(run)
+        if record and record["argv"][1:] != self.command(run)[1:]:  # the lerobot-train path may differ
+            raise BenchError(f"run {run.key} in {self.out} was started with other arguments "
+                             f"({shlex.join(record['argv'][1:])}); use another --out")
+        if record.get("status") == "done":
+            return "done"
+        return "resume" if (self.run_dir(run) / TRAIN_DIR / RESUME_CONFIG).is_file() else "fresh"
+
+    def _write_record(self, run: Run, **fields) -> None:
+        path = self.run_dir(run) / RUN_FILE
+        path.write_text(json.dumps({**self.record(run), **fields}, indent=2) + "\n")
+
+    def launch(self, run: Run) -> tuple[subprocess.Popen, int]:
+        """Start (or resume) `run`; its lock is held by this process and the child until both have exited."""
+        folder = self.run_dir(run)
+        folder.mkdir(parents=True, exist_ok=True)
+        lock = os.open(folder / LOCK_FILE, os.O_RDWR | os.O_CREAT)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(lock)
+            raise BenchError(f"run {run.key} is in use by another process (a bench on {self.out}, or a lerobot-train "
+                             "still writing its checkpoint); retry when it has exited") from None
+        try:
+            state = self.state(run)
+            if state == "fresh":
+                shutil.rmtree(folder / TRAIN_DIR, ignore_errors=True)  # killed before its first checkpoint
+                argv = self.command(run)
+                self._write_record(run, argv=argv)
+            else:
+                argv = [_lerobot_train(), f"--config_path={folder / TRAIN_DIR / RESUME_CONFIG}", "--resume=true"]
+            self._write_record(run, status="started")
+            with (folder / LOG_FILE).open("a") as log:
+                log.write(f"=== bench {state} {time.strftime('%Y-%m-%d %H:%M:%S')}: {shlex.join(argv)}\n")
+                log.flush()
+                env = {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", **os.environ}
+                proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                        pass_fds=(lock,), preexec_fn=_die_with_parent)  # noqa: PLW1509 (prctl only)
+        except BaseException:
+            os.close(lock)
+            raise
+        print(f"{state:>6} {run.key} (pid {proc.pid})", flush=True)
+        return proc, lock
+
+    def finish(self, run: Run, returncode: int, lock: int, interrupted: bool) -> bool:
+        """Record how the run ended; True if it finished."""
+        status = "done" if returncode == 0 else "interrupted" if interrupted else "failed"
+        self._write_record(run, status=status, returncode=returncode)
+        os.close(lock)
+        if status == "failed":
+            print(f"failed {run.key} (exit {returncode}); see {self.run_dir(run) / LOG_FILE}", flush=True)
+        return status == "done"
+
+    def execute(self, jobs: int) -> list[Run]:
+        """Run every unfinished run, `jobs` at a time; on SIGINT/SIGTERM/SIGHUP (or any error) the live runs write a
+        checkpoint and stop, then the exception propagates (KeyboardInterrupt for the signals)."""
+        todo = [run for run in self.runs if self.state(run) != "done"]
+        active: dict[Run, tuple[subprocess.Popen, int]] = {}
+        failed: list[Run] = []
+        previous = {sig: signal.signal(sig, signal.default_int_handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+        try:
+            while todo or active:
+                while todo and len(active) < jobs:
+                    run = todo.pop(0)
+                    active[run] = self.launch(run)
+                time.sleep(POLL_S)
+                for run, (proc, lock) in list(active.items()):
+                    if proc.poll() is not None:
+                        del active[run]
+                        if not self.finish(run, proc.returncode, lock, interrupted=False):
+                            failed.append(run)
+        except BaseException:
+            for proc, _ in active.values():
+                proc.send_signal(signal.SIGTERM)  # the policy finishes its update, writes a checkpoint, exits
+            for run, (proc, lock) in active.items():
+                self.finish(run, proc.wait(), lock, interrupted=True)
+            raise
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return failed
+
+
+def _lerobot_train() -> str:
+    local = Path(sys.executable).parent / "lerobot-train"
+    found = str(local) if local.is_file() else shutil.which("lerobot-train")
+    if found is None:
+        raise BenchError("lerobot-train is not on PATH (install lerobot)")
+    return found
+
+
+try:
+    _PRCTL = ctypes.CDLL("libc.so.6").prctl  # resolved here: the child between fork and exec only calls it
+except OSError:
+    _PRCTL = None
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM (checkpoint and exit) if the harness dies without stopping it (Linux)."""
+    if _PRCTL is not None:
+        _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def parse_log(text: str) -> tuple[list[dict], list[dict]]:
+    """(evaluations, analysis metrics) in a lerobot-train log; a step seen again (after a resume) keeps its last value.
+
+    Evaluations: {"step", "return" (lerobot's avg_sum_reward), "n_episodes", "episode_returns"} from lerobot-train's
+    "Eval policy at step N" / "Suite ... aggregated" lines; metrics: {"env_steps", *ANALYSIS_KEYS present} from the
+    policy's `sd2ail k=v` lines.
+    """
+    evals: dict[int, dict] = {}
+    metrics: dict[int, dict] = {}
+    step, episodes = None, []
+    for line in re.split(r"[\r\n]+", text):
+        if m := _EVAL.search(line):
+            step, episodes = int(m.group(1)), []
+        elif (m := _EPISODES.search(line)) and step is not None:
+            episodes = [float(v) for v in m.group(1).split(",") if v.strip()]
+        elif (m := _OVERALL.search(line)) and step is not None:
+            evals[step] = {"step": step, "return": float(m.group(1)), "n_episodes": int(m.group(2)),
+                           "episode_returns": episodes}
+            step = None
+        elif m := _METRICS.search(line):
+            values = dict(pair.split("=", 1) for pair in m.group(1).split())
+            found = {k: float(values[k]) for k in ANALYSIS_KEYS if k in values}
+            if found and "env_steps" in values:
+                env_steps = int(float(values["env_steps"]))
+                metrics[env_steps] = {"env_steps": env_steps, **found}
+    return [evals[s] for s in sorted(evals)], [metrics[s] for s in sorted(metrics)]
+
+
+def _datasets(specs: list[str], tasks: list[str]) -> dict[str, Path]:
+    roots: dict[str, Path] = {}
+    for spec in specs:
+        task, sep, root = spec.partition("=")
+        if not sep or task not in TASKS:
+            raise BenchError(f"--dataset {spec}: expected TASK=ROOT with TASK one of {', '.join(TASKS)}")
+        roots[task] = Path(root).resolve()
+    missing = [t for t in tasks if t not in roots]
+    if missing:
+        raise BenchError(f"no expert dataset for task '{missing[0]}': pass --dataset {missing[0]}=<dataset root>")
+    return roots
+
+
+def plan(args: argparse.Namespace) -> Bench:
+    """The Bench of parsed CLI arguments; every bad input is a BenchError."""
+    for kind, names, known in (("task", args.tasks, TASKS), ("variant", args.variants, VARIANTS)):
+        unknown = [name for name in names if name not in known]
+        if unknown:
+            raise BenchError(f"unknown {kind} '{unknown[0]}' (known: {', '.join(known)})")
+    train_args = args.train_args[1:] if args.train_args[:1] == ["--"] else args.train_args
+    own = [a for a in train_args if a.startswith(OWN_FLAGS)]
+    if own:
+        raise BenchError(f"{own[0]}: the bench sets this itself (use its own options, e.g. --steps)")
+    roots = _datasets(args.dataset, args.tasks)
+    presets = {t: (args.configs / f"sd2ail_{t}.json").resolve() for t in args.tasks}
+    for task, preset in presets.items():
+        if not preset.is_file():
+            raise BenchError(f"no preset {preset} for task '{task}' (run from the repository root or pass --configs)")
+    experts = {t: load_expert(t, roots[t], max(args.trajectories)) for t in args.tasks}
+    t_axis = args.diffusion_steps or [None]
+    runs = [Run(task, n, variant, seed, t)  # seed-major: every variant has a first seed before any has a second
+            for seed in args.seeds for task in args.tasks for n in args.trajectories for variant in args.variants
+            for t in (t_axis if variant in DIFFUSION_VARIANTS else [None])]
+    runs = list(dict.fromkeys(runs))
+    return Bench(args.out.resolve(), runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    from lerobot_sd2ail.bench_report import write_report
+
+    bench = plan(args)
+    if args.dry_run:
+        states = [bench.state(run) for run in bench.runs]
+        for run, state in zip(bench.runs, states, strict=True):
+            print(f"{state:>6} {run.key}: {shlex.join(bench.command(run)[1:])}")
+        print(f"{len(states)} runs: {states.count('done')} done, {states.count('resume')} to resume, "
+              f"{states.count('fresh')} to start")
+        return 0
+    failed: list[Run] = []
+    if not args.report_only:
+        try:
+            failed = bench.execute(args.jobs)
+        except KeyboardInterrupt:
+            print("interrupted: the live runs wrote checkpoints; rerun the same command to resume", file=sys.stderr)
+            return 130
+    for path in write_report(bench):
+        print(f"wrote {path}")
+    if failed:
+        print(f"error: {len(failed)} runs failed: {', '.join(r.key for r in failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def add_bench(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("bench", help="benchmark variants with resumable lerobot-train runs; report")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (runs, results.json, table.md, PNGs)")
+    parser.add_argument("--tasks", nargs="+", default=["hopper"], help=f"of: {', '.join(TASKS)}")
+    parser.add_argument("--dataset", action="append", default=[], metavar="TASK=ROOT",
+                        help="expert dataset of a task, recorded by `lerobot-sd2ail record` (one per task)")
+    parser.add_argument("--trajectories", nargs="+", type=_positive, default=[1, 4, 16],
+                        help="expert trajectories per run: episodes 0..n-1 of the dataset")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help=f"of: {', '.join(VARIANTS)}")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--diffusion-steps", nargs="+", type=_positive, metavar="T",
+                        help="T ablation: one run per T for the diffusion variants (default: the preset's T)")
+    parser.add_argument("--steps", type=_positive, help="lerobot-train steps = env steps (default: the preset's)")
+    parser.add_argument("--eval-freq", type=_positive, help="evaluate every N steps (default: the preset's)")
+    parser.add_argument("--save-freq", type=_positive, help="checkpoint every N steps (default: the preset's)")
+    parser.add_argument("--configs", type=Path, default=Path("configs"),
+                        help="folder of the sd2ail_<task>.json presets")
+    parser.add_argument("--jobs", type=_positive, default=1, help="runs in flight at once (each uses one core)")
+    parser.add_argument("--dry-run", action="store_true", help="list the runs and their state; start nothing")
+    parser.add_argument("--report-only", action="store_true", help="write the report from the runs as they are")
+    parser.add_argument("train_args", nargs=argparse.REMAINDER, help="after --: more lerobot-train arguments")
+    parser.set_defaults(run=run_bench)

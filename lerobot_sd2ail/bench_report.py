@@ -1,0 +1,194 @@
+"""The bench's outputs: results.json (every evaluation and analysis metric of every run), table.md, PNG plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_sd2ail import analysis
+from lerobot_sd2ail.bench import (
+    ANALYSIS_KEYS,
+    LOG_FILE,
+    TASKS,
+    Bench,
+    BenchError,
+    Run,
+    parse_log,
+)
+
+RESULTS, TABLE = "results.json", "table.md"
+
+
+def _finite(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _aligned(series: Sequence[list[dict]], x: str, y: str) -> tuple[list[int], np.ndarray]:
+    """(x values common to every series, array (series, len(x)) of y there); only series that have `y`."""
+    series = [[p for p in s if p.get(y) is not None] for s in series]
+    series = [s for s in series if s]
+    if not series:
+        return [], np.zeros((0, 0))
+    common = sorted(set.intersection(*({p[x] for p in s} for s in series)))
+    return common, np.array([[next(p[y] for p in s if p[x] == c) for c in common] for s in series])
+
+
+def run_results(bench: Bench, run: Run) -> dict:
+    """One run's record: its identity, status, every evaluation and analysis metric, and missing evaluations."""
+    folder = bench.run_dir(run)
+    record = bench.record(run)
+    log = folder / LOG_FILE
+    evals, metrics = parse_log(log.read_text(errors="replace")) if log.is_file() else ([], [])
+    evals = [{**e, "return": _finite(e["return"])} for e in evals]
+    status = record.get("status", "not started")
+    steps, eval_freq = bench.schedule(run)
+    got = {e["step"] for e in evals}
+    missing = [s for s in range(eval_freq, steps + 1, eval_freq) if s not in got] if status == "done" else []
+    return {"key": run.key, "task": run.task, "env": TASKS[run.task], "trajectories": run.trajectories,
+            "variant": run.variant, "label": run.label, "diffusion_steps": run.diffusion_steps, "seed": run.seed,
+            "status": status, "steps": steps, "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
+            "analysis": [{k: _finite(v) if k != "env_steps" else v for k, v in m.items()} for m in metrics],
+            "log": str(log)}
+
+
+def summarise(runs: list[dict], expert_return: float) -> dict:
+    """Both protocols (and as fractions of the expert return) and the final analysis metrics of one group of seeds."""
+    steps, curves = _aligned([r["evals"] for r in runs], "step", "return")
+    row = {"seeds": len(runs), "done": sum(r["status"] == "done" for r in runs), "evaluated_seeds": len(curves),
+           "last_step": steps[-1] if steps else None, "evaluations": len(steps)}
+    if steps:
+        (paper, paper_std), (final, final_std) = analysis.paper_protocol(curves), analysis.final_protocol(curves)
+        row.update(paper=paper, paper_std=paper_std, paper_fraction=_finite(analysis.fraction(paper, expert_return)),
+                   final=final, final_std=final_std, final_fraction=_finite(analysis.fraction(final, expert_return)))
+    for key in ANALYSIS_KEYS:  # each seed's mean over its last 5 logged values, then the mean over seeds
+        finals = [np.mean(v[-analysis.FINAL_EVALS:]) for r in runs
+                  if (v := [m[key] for m in r["analysis"] if m.get(key) is not None])]
+        row[key] = float(np.mean(finals)) if finals else None
+    return row
+
+
+def collect(bench: Bench) -> dict:
+    """Everything the report shows, as one JSON-able dict."""
+    runs = [run_results(bench, run) for run in bench.runs]
+    tasks = {t: {"env": TASKS[t], "dataset": str(e.root), "episodes": e.episodes, "episode_returns": e.returns,
+                 "expert_return": e.mean_return} for t, e in bench.experts.items()}
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        groups.setdefault((r["task"], r["trajectories"], r["label"]), []).append(r)
+    table = [{"task": task, "env": TASKS[task], "trajectories": n, "variant": label,
+              "expert_return": tasks[task]["expert_return"], **summarise(group, tasks[task]["expert_return"])}
+             for (task, n, label), group in groups.items()]
+    return {"tasks": tasks, "runs": runs, "table": table,
+            "protocols": {"paper": f"max over evaluations of the seed mean of {analysis.SMOOTH_WINDOW}-point "
+                                   "smoothed (edge-padded) curves; ± seed std there",
+                          "final": f"seed mean of each seed's mean of its last {analysis.FINAL_EVALS} evaluations; "
+                                   "± seed std"}}
+
+
+def _cell(value: float | None, std: float | None = None, fmt: str = ".1f") -> str:
+    if value is None:
+        return "–"
+    return f"{value:{fmt}} ± {std:{fmt}}" if std is not None else f"{value:{fmt}}"
+
+
+def markdown_table(results: dict) -> str:
+    """table.md: both protocols with their fractions of the expert return, and the analysis metrics."""
+    lines = ["# SD2AIL benchmark", "",
+             f"- Paper protocol: {results['protocols']['paper']}.",
+             f"- Final return: {results['protocols']['final']}.",
+             ("- × expert: the value divided by the expert return, the mean return of all episodes of the task's "
+              "expert dataset (meta/sd2ail.json)."),
+             "- Seeds are aligned on the evaluation steps they all have; *last step* is the last of those.",
+             ("- FD: Fréchet distance to the real expert (s, a) (model space: observations normalised by the expert "
+              "statistics, actions in [-1, 1]) of the pseudo-expert buffer and of the random warm-up transitions; "
+              "corr: Pearson correlation of the surrogate and the env reward on the agent batch of an update. Each "
+              "seed's mean over its last 5 logged values, then the mean over seeds."), "",
+             ("| task | trajectories | variant | seeds (done) | last step | paper protocol | × expert | final return "
+              "| × expert | FD pseudo–real | FD random–real | reward–env corr |"),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for row in results["table"]:
+        lines.append(
+            f"| {row['env']} | {row['trajectories']} | {row['variant']} | {row['seeds']} ({row['done']}) "
+            f"| {row['last_step'] if row['last_step'] is not None else '–'} "
+            f"| {_cell(row.get('paper'), row.get('paper_std'))} | {_cell(row.get('paper_fraction'), fmt='.3f')} "
+            f"| {_cell(row.get('final'), row.get('final_std'))} | {_cell(row.get('final_fraction'), fmt='.3f')} "
+            f"| {_cell(row['fd_pseudo_real'], fmt='.2f')} | {_cell(row['fd_random_real'], fmt='.2f')} "
+            f"| {_cell(row['reward_env_corr'], fmt='.3f')} |")
+    experts = [f"{t['env']} {t['expert_return']:.1f} ({t['episodes']} episodes)" for t in results["tasks"].values()]
+    return "\n".join([*lines, "", f"Expert returns: {', '.join(experts)}.", ""])
+
+
+def _band(ax, x: list[int], values: np.ndarray, label: str, **style) -> None:
+    mean, std = values.mean(axis=0), values.std(axis=0)
+    seeds = values.shape[0]
+    (line,) = ax.plot(x, mean, label=f"{label} ({seeds} seed{'s' if seeds > 1 else ''})", **style)
+    ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+
+
+def plot_group(out: Path, task: str, n: int, runs: list[dict], expert_return: float) -> list[Path]:
+    """curves_<task>_traj<n>.png (mean ± std over seeds, expert line) and analysis_<task>_traj<n>.png."""
+    try:
+        import matplotlib
+    except ModuleNotFoundError:
+        raise BenchError("the bench plots need matplotlib: pip install 'lerobot_policy_sd2ail[bench]'") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(dict.fromkeys(r["label"] for r in runs))
+    by_label = {label: [r for r in runs if r["label"] == label] for label in labels}
+    title = f"{TASKS[task]}, {n} expert trajector{'y' if n == 1 else 'ies'}"
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for label, group in by_label.items():
+        steps, curves = _aligned([r["evals"] for r in group], "step", "return")
+        if steps:
+            _band(ax, steps, curves, label, marker="o", markersize=3)
+    ax.axhline(expert_return, color="black", linestyle="--", label=f"expert ({expert_return:.1f})")
+    ax.set(title=title, xlabel="lerobot-train step (= env step)", ylabel="evaluation return")
+    ax.legend(fontsize=8)
+    paths = [out / f"curves_{task}_traj{n}.png"]
+    fig.tight_layout()
+    fig.savefig(paths[0], dpi=120)
+    plt.close(fig)
+    fig, (ax_fd, ax_corr) = plt.subplots(1, 2, figsize=(11, 4.5))
+    drawn = False
+    for label, group in by_label.items():
+        series = [r["analysis"] for r in group]
+        for ax, key in ((ax_fd, "fd_pseudo_real"), (ax_corr, "reward_env_corr")):
+            x, values = _aligned(series, "env_steps", key)
+            if x:
+                _band(ax, x, values, label)
+                drawn = True
+        x, values = _aligned(series, "env_steps", "fd_random_real")
+        if x:
+            ax_fd.axhline(float(values.mean()), linestyle=":", color="gray", label=f"random warm-up ({label})")
+    if not drawn:
+        plt.close(fig)
+        return paths
+    ax_fd.set(title=f"{title}: FD to real experts", xlabel="env step", ylabel="Fréchet distance")
+    ax_corr.set(title="surrogate vs env reward", xlabel="env step", ylabel="Pearson correlation")
+    for ax in (ax_fd, ax_corr):
+        ax.legend(fontsize=7)
+    paths.append(out / f"analysis_{task}_traj{n}.png")
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def write_report(bench: Bench) -> list[Path]:
+    """Write results.json, table.md and the PNGs into the bench's output folder; return their paths."""
+    bench.out.mkdir(parents=True, exist_ok=True)
+    results = collect(bench)
+    paths = [bench.out / RESULTS, bench.out / TABLE]
+    paths[0].write_text(json.dumps(results, indent=1, allow_nan=False) + "\n")
+    paths[1].write_text(markdown_table(results))
+    groups: dict[tuple[str, int], list[dict]] = {}
+    for r in results["runs"]:
+        groups.setdefault((r["task"], r["trajectories"]), []).append(r)
+    for (task, n), runs in groups.items():
+        paths += plot_group(bench.out, task, n, runs, results["tasks"][task]["expert_return"])
+    return paths

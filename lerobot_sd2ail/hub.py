@@ -1,0 +1,273 @@
+"""Hugging Face Hub: model cards and checkpoint summaries for lerobot's own push, dataset push/pull, clear errors.
+
+Nothing here talks to huggingface.co directly: every call goes through `huggingface_hub` to the configured endpoint
+(`HF_ENDPOINT`), and cards are validated by that endpoint when they are committed (`RepoCard.validate()`, which
+posts to huggingface.co whatever the endpoint, is never called).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from importlib.resources import files
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import requests
+import torch
+from huggingface_hub import HfApi, ModelCard, ModelCardData, constants, get_token, snapshot_download
+from huggingface_hub.errors import (
+    EntryNotFoundError,
+    HfHubHTTPError,
+    HFValidationError,
+    OfflineModeIsEnabled,
+    RepositoryNotFoundError,
+    RevisionNotFoundError,
+)
+from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
+from lerobot.utils.constants import HF_LEROBOT_HOME
+
+from lerobot_sd2ail import synthetic
+
+if TYPE_CHECKING:
+    from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+
+SUMMARY_FILE = "sd2ail_summary.json"  # beside config.json in pretrained_model/ (and so on the Hub)
+TAU_CHUNK = 4096  # expert frames per all-T confidence pass when computing tau
+SWITCHES = ("use_pseudo_experts", "use_pedr", "discriminator_type", "reward_source", "behavior_cloning")
+
+
+class HubError(RuntimeError):
+    """A Hub transfer that failed; the message is one line and says what is left locally."""
+
+
+@contextmanager
+def hub_errors(action: str, local: Path | str | None = None) -> Iterator[None]:
+    """Re-raise Hub and connection failures of `action` (e.g. "push dataset user/x") as a one-line HubError."""
+    endpoint = constants.ENDPOINT
+    intact = f"; the local files at {local} are intact" if local is not None else ""
+    try:
+        yield
+    except HfHubHTTPError as e:
+        status = e.response.status_code if e.response is not None else None
+        server = (e.server_message or "").strip().replace("\n", " ")
+        if status in (401, 403) and not get_token():
+            why = "no Hugging Face token (set HF_TOKEN or run `hf auth login`)"
+        elif status in (401, 403):
+            why = f"{endpoint} refused the token (HTTP {status}: {server})"
+        elif isinstance(e, RepositoryNotFoundError):
+            why = f"the repository does not exist on {endpoint} (check the id; a private repo needs a token)"
+        elif isinstance(e, RevisionNotFoundError):
+            why = f"the revision does not exist on {endpoint}"
+        elif isinstance(e, EntryNotFoundError):
+            why = f"the file does not exist on {endpoint}"
+        else:
+            why = f"{endpoint} answered HTTP {status}: {server or e}"
+        raise HubError(f"cannot {action}: {why}{intact}") from e
+    except OfflineModeIsEnabled as e:
+        raise HubError(f"cannot {action}: HF_HUB_OFFLINE is set{intact}") from e
+    except (requests.ConnectionError, requests.Timeout) as e:
+        raise HubError(f"cannot {action}: lost the connection to {endpoint} ({type(e).__name__}){intact}") from e
+
+
+# ---------------------------------------------------------------- checkpoints
+def checkpoint_dir(spec: str) -> tuple[Path, str]:
+    """(local pretrained_model folder, a description) for a local checkpoint folder or a Hub model id."""
+    path = Path(spec)
+    if path.is_dir():
+        path = path / "pretrained_model" if (path / "pretrained_model").is_dir() else path
+        if not (path / "config.json").is_file():
+            raise HubError(f"--policy.path {spec} has no config.json (pass a pretrained_model folder)")
+        return path, str(path.resolve())
+    try:
+        with hub_errors(f"download model {spec}"):
+            local = Path(snapshot_download(spec, repo_type="model", allow_patterns=["*.json", "*.safetensors", "*.md"]))
+    except HFValidationError as e:
+        raise HubError(f"--policy.path {spec} is neither a local checkpoint folder nor a Hub model id") from e
+    return local, f"{spec}@{local.name}"
+
+
+def read_summary(directory: Path) -> dict[str, Any]:
+    """The checkpoint summary written by `write_checkpoint_extras` ({} for checkpoints without one)."""
+    path = directory / SUMMARY_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def lerobot_step(policy: SD2AILPolicy) -> int:
+    """lerobot-train steps done by the run (one step = env_steps_per_update env steps, warm-up included)."""
+    run = policy._run
+    if run is None:
+        return 0
+    return run.collector.env_steps // policy.config.env_steps_per_update if run.collector else run.updates
+
+
+@torch.no_grad()
+def expert_tau(policy: SD2AILPolicy) -> tuple[float, int] | None:
+    """(tau = mean all-T D over every real expert frame of the run, frames), on a private fixed-seed RNG stream."""
+    run = policy._run
+    if run is None or not policy.config.uses_pseudo_experts:
+        return None
+    x = torch.cat([buffer.data[: buffer.count] for buffer in run.experts.buffers]).to(policy.obs_mean)
+    device = policy.obs_mean.device
+    cuda = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda):
+        torch.manual_seed(0)
+        d = torch.cat([policy.discriminator.confidence(chunk) for chunk in x.split(TAU_CHUNK)])
+    return float(d.double().mean()), int(x.shape[0])
+
+
+def checkpoint_summary(policy: SD2AILPolicy) -> dict[str, Any]:
+    """Task, variant, steps, expert data and tau of the run, as stored in SUMMARY_FILE."""
+    cfg, run, ctx, meta = policy.config, policy._run, policy._context, policy._dataset_meta
+    summary: dict[str, Any] = {"task": cfg.env_task, "task_kwargs": cfg.env_task_kwargs,
+                               "variant": policy.variant_name(), "switches": {k: getattr(cfg, k) for k in SWITCHES}}
+    if run is None:
+        return summary
+    episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
+    summary.update(step=lerobot_step(policy), updates=run.updates,
+                   env_steps=run.collector.env_steps if run.collector else 0,
+                   pseudo_buffer=len(run.pseudo) if run.pseudo is not None else 0)
+    summary["expert"] = {"repo_id": meta.repo_id if meta else None, "episodes": episodes,
+                         "trajectories": len(run.experts.buffers),
+                         "frames": sum(buffer.count for buffer in run.experts.buffers)}
+    tau = expert_tau(policy)
+    if tau is not None:
+        summary.update(tau=tau[0], tau_frames=tau[1])
+    return summary
+
+
+def write_checkpoint_extras(policy: SD2AILPolicy, directory: Path) -> None:
+    """SUMMARY_FILE beside the weights; in a lerobot-train checkpoint with `pseudo_export`, the pseudo-expert export."""
+    summary = checkpoint_summary(policy)
+    (directory / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    if policy.config.pseudo_export and directory.name == "pretrained_model":
+        export_pseudo_experts(policy, directory.parent / synthetic.EXPORT_DIR, f"`{directory.resolve()}`", summary)
+
+
+def export_pseudo_experts(policy: SD2AILPolicy, root: Path, source: str, summary: dict[str, Any]) -> Path | None:
+    """Write the run's pseudo-expert buffer as a dataset at `root` (replacing an earlier export there)."""
+    data = synthetic.buffer_contents(policy)
+    if data is None:
+        logging.info("sd2ail: the pseudo-expert buffer is empty; nothing exported to %s", root)
+        return None
+    shutil.rmtree(root, ignore_errors=True)
+    repo_id = policy.config.pseudo_export_repo_id or f"local/{policy.config.env_task}-pseudo-experts"
+    provenance = {"generated_by": f"the pseudo-expert buffer of an SD2AIL run at lerobot-train step {summary['step']}",
+                  "source": source, "step": summary["step"], "tau": summary.get("tau"),
+                  "tau_source": "each update admitted D > mean D of its real-expert batch; this is the mean D of all "
+                                "real experts with the final weights"}
+    synthetic.write_pseudo_expert_dataset(data, repo_id, root, policy.config.env_task, policy.config.env_task_kwargs,
+                                          provenance)
+    logging.info("sd2ail: exported %d pseudo-experts to %s", len(data), root)
+    return root
+
+
+def _last_eval() -> dict | None:
+    """lerobot-train's most recent `eval_info`, read from the training loop's frame (None if it did not evaluate)."""
+    frame = sys._getframe(1)
+    while frame is not None:
+        info = frame.f_locals.get("eval_info")
+        if isinstance(info, dict) and "overall" in info:
+            return info
+        frame = frame.f_back
+    return None
+
+
+def _evaluation_text(policy: SD2AILPolicy) -> str:
+    ctx = policy._context
+    info = _last_eval()
+    if info is None or ctx is None or not ctx.train_cfg.eval_freq or not info.get("per_task"):
+        return ("Not evaluated during training. Evaluate with the `lerobot-eval` command below (deterministic "
+                "tanh(mean) actions; lerobot-eval seeds episode i with `--seed` + i).")
+    cfg = ctx.train_cfg
+    returns = [r for task in info.get("per_task", []) for r in task["metrics"]["sum_rewards"]]
+    step = cfg.steps // cfg.eval_freq * cfg.eval_freq
+    seed = "unseeded" if cfg.seed is None else f"episode i reset with seed {cfg.seed} + i"
+    return (f"Average return **{sum(returns) / len(returns):.2f}** over {synthetic.plural(len(returns), 'episode')} "
+            f"(per episode: {', '.join(f'{r:.1f}' for r in returns)}). Protocol: lerobot-train's evaluation at step "
+            f"{step} on `{cfg.env.task}` with its own time limit, deterministic tanh(mean) actions, {seed}.")
+
+
+def render_model_card(policy: SD2AILPolicy, dataset_repo_id: str | None, license: str | None,
+                      tags: list[str] | None) -> ModelCard:
+    """The model card of hub_cards/model_card.md with the run's real values (lerobot's generate_model_card hook)."""
+    cfg = policy.config
+    summary = checkpoint_summary(policy)
+    expert, ctx = summary.get("expert"), policy._context
+    steps = "unknown (not saved by lerobot-train)"
+    if "step" in summary:
+        total = f" of {ctx.steps}" if ctx is not None else ""
+        steps = (f"{summary['step']}{total} lerobot-train steps: {summary['env_steps']} env steps, "
+                 f"{summary['updates']} SD2AIL updates after {cfg.warmup_steps} random warm-up steps")
+    pseudo = "not used by this variant"
+    if cfg.uses_pseudo_experts and "pseudo_buffer" in summary:
+        pseudo = f"{summary['pseudo_buffer']} samples (capacity {cfg.pseudo_buffer_capacity})"
+        if cfg.pseudo_export_repo_id:
+            pseudo += f", published as the dataset `{cfg.pseudo_export_repo_id}`"
+    card_data = ModelCardData(
+        license=license or "apache-2.0", library_name="lerobot", pipeline_tag="robotics", model_name="sd2ail",
+        tags=sorted(set(tags or []) | {"robotics", "lerobot", "sd2ail", "imitation-learning", str(cfg.env_task)}),
+        datasets=[dataset_repo_id] if dataset_repo_id else None,
+    )
+    template = files("lerobot_sd2ail").joinpath("hub_cards", "model_card.md").read_text(encoding="utf-8")
+    return ModelCard.from_template(
+        card_data, template_str=template, repo_id=cfg.repo_id, task=cfg.env_task, variant=policy.variant_name(),
+        task_kwargs=f" with `{cfg.env_task_kwargs}`" if cfg.env_task_kwargs else "",
+        dataset_repo_id=dataset_repo_id,
+        expert=(f"{expert['trajectories']} trajector{'y' if expert['trajectories'] == 1 else 'ies'} "
+                f"({expert['frames']} frames; episodes {expert['episodes'] or 'all'})") if expert else "unknown",
+        steps=steps, pseudo=pseudo, evaluation=_evaluation_text(policy),
+        tau=f"{summary['tau']:.6g} over {summary['tau_frames']} frames" if "tau" in summary else "not used",
+        switches=[(name, str(value).lower() if isinstance(value, bool) else value)
+                  for name, value in summary["switches"].items()],
+    )
+
+
+def push_pseudo_export(policy: SD2AILPolicy, output_dir: Path) -> None:
+    """At the end of training (with push_to_hub): export the final buffer to <output_dir>/pseudo_experts and push it."""
+    repo_id = policy.config.pseudo_export_repo_id
+    if repo_id is None:
+        return
+    source = f"`{policy.config.repo_id}` (lerobot-train output `{Path(output_dir).resolve()}`)"
+    root = export_pseudo_experts(policy, Path(output_dir) / synthetic.EXPORT_DIR, source, checkpoint_summary(policy))
+    if root is None:
+        logging.warning("sd2ail: the pseudo-expert buffer is empty: nothing pushed to %s", repo_id)
+        return
+    push_dataset(root, repo_id, policy.config.private)
+
+
+# ---------------------------------------------------------------- datasets
+def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
+    """Upload a local pseudo-expert LeRobotDataset (its README.md is the card) and tag LeRobot's codebase version.
+
+    Like `LeRobotDataset.push_to_hub`, minus its `RepoCard.validate()` call; stale remote data/meta files are deleted.
+    """
+    with hub_errors(f"push dataset {repo_id}", local=root):
+        api = HfApi()
+        api.create_repo(repo_id, repo_type="dataset", private=private, exist_ok=True)
+        commit = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=root,
+                                   commit_message="Upload SD2AIL pseudo-expert dataset", ignore_patterns=["images/"],
+                                   delete_patterns=["data/*", "meta/*"])
+        with suppress(RevisionNotFoundError):
+            api.delete_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
+        api.create_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
+    logging.info("sd2ail: pushed %s to %s", root, commit.commit_url)
+    return commit.oid
+
+
+def download_dataset(repo_id: str) -> Path:
+    """Download a dataset repo at LeRobot's codebase-version tag into $HF_LEROBOT_HOME/<repo_id>."""
+    from lerobot.datasets.utils import get_safe_version
+
+    root = HF_LEROBOT_HOME / repo_id
+    try:
+        with hub_errors(f"download dataset {repo_id}"):
+            revision = get_safe_version(repo_id, CODEBASE_VERSION)
+            snapshot_download(repo_id, repo_type="dataset", revision=revision, local_dir=root)
+    except HFValidationError as e:
+        raise HubError(f"dataset {repo_id} is neither a local folder nor a Hub dataset id") from e
+    return root

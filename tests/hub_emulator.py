@@ -1,0 +1,375 @@
+"""An in-memory Hugging Face Hub on 127.0.0.1 that the real `huggingface_hub` 0.35 client pushes to and pulls from.
+
+It speaks the endpoints of ../shared/design/hub-testing.md: create_repo (409 when it exists), repo info per revision
+(file list, sha, `xetEnabled: false`), preupload, NDJSON commits, validate-yaml, the LFS batch API with PUT uploads,
+HEAD/GET resolve, refs, tags and branches, and the file tree (for `upload_folder(delete_patterns=...)`). Writes need
+`Authorization: Bearer <token>` (401 otherwise); unknown repos, revisions and files answer 404 with the Hub's
+`X-Error-Code`, so the client raises its own typed errors. Repos are never Xet-enabled: the Xet upload path of real
+new Hub repos cannot be exercised offline. `die_during(method, path_part)` makes the server drop the connection
+mid-request and stop listening.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import re
+import socket
+import threading
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from urllib.parse import parse_qs, unquote, urlsplit
+
+TOKEN = "hf_emulator_write_token"
+USER = "user"
+LFS_SUFFIXES = (".safetensors", ".parquet", ".bin", ".pt", ".mp4", ".npz", ".h5", ".hdf5", ".arrow")
+LFS_THRESHOLD = 10 * 1024 * 1024  # the Hub stores files above 10 MB in LFS whatever their name
+GITATTRIBUTES = "".join(f"*{s} filter=lfs diff=lfs merge=lfs -text\n" for s in LFS_SUFFIXES).encode()
+KINDS = {"models": "model", "datasets": "dataset"}
+PREFIX = {"model": "", "dataset": "datasets/"}
+REPO = r"(?P<repo>[\w.-]+/[\w.-]+)"
+
+
+class HubHTTPError(Exception):
+    """An error answer: status, the Hub's X-Error-Code and message."""
+
+    def __init__(self, status: int, message: str, code: str | None = None, extra: dict | None = None):
+        super().__init__(message)
+        self.status, self.message, self.code, self.extra = status, message, code, extra or {}
+
+
+@dataclass(frozen=True)
+class StoredFile:
+    content: bytes
+    lfs: bool
+
+    @property
+    def sha256(self) -> str:
+        return hashlib.sha256(self.content).hexdigest()
+
+    @property
+    def git_sha1(self) -> str:
+        return hashlib.sha1(b"blob %d\0" % len(self.content) + self.content).hexdigest()
+
+
+@dataclass
+class Commit:
+    oid: str
+    message: str
+    files: dict[str, StoredFile]
+
+
+@dataclass
+class Repo:
+    kind: str
+    repo_id: str
+    private: bool
+    commits: dict[str, Commit] = field(default_factory=dict)
+    branches: dict[str, str] = field(default_factory=dict)
+    tags: dict[str, str] = field(default_factory=dict)
+
+    def resolve(self, revision: str) -> Commit:
+        oid = self.branches.get(revision) or self.tags.get(revision) or revision
+        if oid not in self.commits:
+            raise HubHTTPError(404, f"Invalid rev id: {revision}", "RevisionNotFound")
+        return self.commits[oid]
+
+    def commit(self, branch: str, files: dict[str, StoredFile], message: str) -> Commit:
+        oid = hashlib.sha1(f"{self.repo_id}:{len(self.commits)}:{message}".encode()).hexdigest()
+        self.commits[oid] = Commit(oid, message, files)
+        self.branches[branch] = oid
+        return self.commits[oid]
+
+
+class HubEmulator:
+    """The Hub's state (repos, uploaded LFS objects, request log) and the HTTP server around it."""
+
+    def __init__(self, tokens: dict[str, str] | None = None):
+        self.tokens = tokens if tokens is not None else {TOKEN: USER}
+        self.repos: dict[tuple[str, str], Repo] = {}
+        self.lfs_objects: dict[str, bytes] = {}
+        self.requests: list[tuple[str, str]] = []
+        self.dead = False
+        self._die: tuple[str, str] | None = None
+        self._lock = threading.Lock()
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), _handler_for(self))
+        self.server.daemon_threads = True
+        self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.server.server_address[1]}"
+
+    def start(self) -> HubEmulator:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        if not self.dead:
+            self.dead = True
+            self.server.shutdown()
+            self.server.server_close()
+
+    def die_during(self, method: str, path_part: str) -> None:
+        """On the next `method` request whose path contains `path_part`: read half its body, drop it, stop serving."""
+        self._die = (method, path_part)
+
+    def repo(self, kind: str, repo_id: str) -> Repo | None:
+        return self.repos.get((kind, repo_id))
+
+    def files(self, kind: str, repo_id: str, revision: str = "main") -> dict[str, bytes]:
+        """Path -> content of a stored revision (what a fresh download must reproduce)."""
+        return {path: f.content for path, f in self.repos[(kind, repo_id)].resolve(revision).files.items()}
+
+    # ---------------------------------------------------------------- request handling
+    def handle(self, method: str, path: str, query: dict, headers, body: bytes) -> tuple[int, dict, bytes]:
+        """Route one request; returns (status, headers, body)."""
+        with self._lock:
+            self.requests.append((method, path))
+        user = self._user(headers)
+        for pattern, verb, route in self._routes():
+            match = re.fullmatch(pattern, path)
+            if match and verb == method:
+                args = {k: unquote(v) for k, v in match.groupdict().items() if v is not None}
+                with self._lock:
+                    return route(user=user, query=query, body=body, headers=headers, **args)
+        raise HubHTTPError(404, f"no route for {method} {path}")
+
+    def _routes(self):
+        api = rf"/api/(?P<kinds>models|datasets)/{REPO}"
+        git = rf"/(?P<prefix>datasets/)?{REPO}"
+        return (
+            (r"/api/repos/create", "POST", self._create_repo),
+            (r"/api/whoami-v2", "GET", self._whoami),
+            (r"/api/validate-yaml", "POST", self._validate_yaml),
+            (rf"{api}(?:/revision/(?P<revision>[^/]+))?", "GET", self._repo_info),
+            (rf"{api}/preupload/(?P<revision>[^/]+)", "POST", self._preupload),
+            (rf"{api}/commit/(?P<revision>[^/]+)", "POST", self._commit),
+            (rf"{api}/tree/(?P<revision>[^/]+)(?:/(?P<folder>.+))?", "GET", self._tree),
+            (rf"{api}/refs", "GET", self._refs),
+            (rf"{api}/tag/(?P<revision>[^/]+)", "POST", self._create_tag),
+            (rf"{api}/tag/(?P<tag>[^/]+)", "DELETE", self._delete_tag),
+            (rf"{api}/branch/(?P<branch>[^/]+)", "POST", self._create_branch),
+            (rf"{git}\.git/info/lfs/objects/batch", "POST", self._lfs_batch),
+            (r"/lfs-upload/(?P<oid>[0-9a-f]{64})", "PUT", self._lfs_put),
+            (rf"{git}/resolve/(?P<revision>[^/]+)/(?P<file>.+)", "HEAD", self._resolve),
+            (rf"{git}/resolve/(?P<revision>[^/]+)/(?P<file>.+)", "GET", self._resolve),
+        )
+
+    def _user(self, headers) -> str | None:
+        auth = headers.get("Authorization", "")
+        if not auth.startswith("Bearer "):
+            return None
+        user = self.tokens.get(auth.removeprefix("Bearer "))
+        if user is None:
+            raise HubHTTPError(401, "Invalid credentials in Authorization header", extra={"message": True})
+        return user
+
+    @staticmethod
+    def _need_user(user: str | None) -> str:
+        if user is None:
+            raise HubHTTPError(401, "Invalid username or password.")
+        return user
+
+    def _get(self, kind: str, repo_id: str, user: str | None) -> Repo:
+        repo = self.repos.get((kind, repo_id))
+        if repo is None or (repo.private and user is None):
+            raise HubHTTPError(404, "Repository not found", "RepoNotFound")
+        return repo
+
+    def _create_repo(self, user, body, **_) -> tuple[int, dict, bytes]:
+        self._need_user(user)
+        req = json.loads(body)
+        kind = req.get("type") or "model"
+        repo_id = f"{req.get('organization') or user}/{req['name']}"
+        url = f"{self.url}/{PREFIX[kind]}{repo_id}"
+        if (kind, repo_id) in self.repos:
+            return _json(409, {"error": f"You already created this {kind} repo", "url": url})
+        repo = self.repos[(kind, repo_id)] = Repo(kind, repo_id, bool(req.get("private")))
+        repo.commit("main", {".gitattributes": StoredFile(GITATTRIBUTES, lfs=False)}, "initial commit")
+        return _json(200, {"url": url, "name": repo_id})
+
+    def _whoami(self, user, **_) -> tuple[int, dict, bytes]:
+        return _json(200, {"type": "user", "name": self._need_user(user), "auth": {"accessToken": {"role": "write"}}})
+
+    def _validate_yaml(self, body, **_) -> tuple[int, dict, bytes]:
+        content = json.loads(body).get("content", "")
+        errors = [] if content.startswith("---\n") and "\n---" in content[4:] else [{"message": "no YAML metadata"}]
+        return _json(400 if errors else 200, {"errors": errors, "warnings": []})
+
+    def _repo_info(self, user, kinds, repo, query, revision="main", **_) -> tuple[int, dict, bytes]:
+        stored = self._get(KINDS[kinds], repo, user)
+        commit = stored.resolve(revision)
+        siblings = [{"rfilename": path} for path in sorted(commit.files)]
+        info = {"id": repo, "sha": commit.oid, "private": stored.private, "siblings": siblings, "tags": [],
+                "xetEnabled": False, "disabled": False, "gated": False}
+        return _json(200, info)
+
+    def _preupload(self, user, kinds, repo, revision, body, **_) -> tuple[int, dict, bytes]:
+        self._need_user(user)
+        self._get(KINDS[kinds], repo, user).resolve(revision)
+        files = [{"path": f["path"], "shouldIgnore": False,
+                  "uploadMode": "lfs" if _is_lfs(f["path"], f["size"]) else "regular"}
+                 for f in json.loads(body)["files"]]
+        return _json(200, {"files": files})
+
+    def _commit(self, user, kinds, repo, revision, body, **_) -> tuple[int, dict, bytes]:
+        self._need_user(user)
+        stored = self._get(KINDS[kinds], repo, user)
+        files = dict(stored.resolve(revision).files)
+        lines = [json.loads(line) for line in body.splitlines() if line.strip()]
+        if not lines or lines[0]["key"] != "header":
+            raise HubHTTPError(400, "the commit payload must start with a header line")
+        for line in lines[1:]:
+            key, value = line["key"], line["value"]
+            if key == "file":
+                files[value["path"]] = StoredFile(base64.b64decode(value["content"]), lfs=False)
+            elif key == "lfsFile":
+                if value["oid"] not in self.lfs_objects:
+                    raise HubHTTPError(400, f"LFS object {value['oid']} of {value['path']} was never uploaded")
+                files[value["path"]] = StoredFile(self.lfs_objects[value["oid"]], lfs=True)
+            elif key == "deletedFile":
+                files.pop(value["path"], None)
+            elif key == "deletedFolder":
+                files = {p: f for p, f in files.items() if not p.startswith(value["path"].rstrip("/") + "/")}
+            else:
+                raise HubHTTPError(400, f"unsupported commit operation {key}")
+        commit = stored.commit(revision, files, lines[0]["value"].get("summary", ""))
+        url = f"{self.url}/{PREFIX[stored.kind]}{repo}/commit/{commit.oid}"
+        return _json(200, {"commitUrl": url, "commitOid": commit.oid, "pullRequestUrl": None})
+
+    def _tree(self, user, kinds, repo, revision, query, folder="", **_) -> tuple[int, dict, bytes]:
+        commit = self._get(KINDS[kinds], repo, user).resolve(revision)
+        prefix = f"{folder.rstrip('/')}/" if folder else ""
+        recursive = query.get("recursive", ["false"])[0].lower() == "true"
+        entries, folders = [], set()
+        for path, stored in sorted(commit.files.items()):
+            if not path.startswith(prefix):
+                continue
+            parts = path[len(prefix) :].split("/")
+            if len(parts) > 1 and not recursive:
+                folders.add(prefix + parts[0])
+                continue
+            folders.update(prefix + "/".join(parts[:i]) for i in range(1, len(parts)))
+            entry = {"type": "file", "path": path, "size": len(stored.content), "oid": stored.git_sha1}
+            if stored.lfs:
+                entry["lfs"] = {"oid": stored.sha256, "size": len(stored.content), "pointerSize": 134}
+            entries.append(entry)
+        tree = [{"type": "directory", "path": f, "oid": hashlib.sha1(f.encode()).hexdigest()} for f in sorted(folders)]
+        return _json(200, tree + entries)
+
+    def _refs(self, user, kinds, repo, **_) -> tuple[int, dict, bytes]:
+        stored = self._get(KINDS[kinds], repo, user)
+
+        def refs(names: dict[str, str], kind: str) -> list[dict]:
+            return [{"name": n, "ref": f"refs/{kind}/{n}", "targetCommit": oid} for n, oid in names.items()]
+
+        return _json(200, {"branches": refs(stored.branches, "heads"), "tags": refs(stored.tags, "tags"),
+                           "converts": []})
+
+    def _create_tag(self, user, kinds, repo, revision, body, **_) -> tuple[int, dict, bytes]:
+        self._need_user(user)
+        stored = self._get(KINDS[kinds], repo, user)
+        tag = json.loads(body)["tag"]
+        if tag in stored.tags:
+            raise HubHTTPError(409, f"Tag {tag} already exists")
+        stored.tags[tag] = stored.resolve(revision).oid
+        return _json(200, {})
+
+    def _delete_tag(self, user, kinds, repo, tag, **_) -> tuple[int, dict, bytes]:
+        self._need_user(user)
+        stored = self._get(KINDS[kinds], repo, user)
+        if stored.tags.pop(tag, None) is None:
+            raise HubHTTPError(404, f"Invalid rev id: {tag}", "RevisionNotFound")
+        return _json(200, {})
+
+    def _create_branch(self, user, kinds, repo, branch, body, **_) -> tuple[int, dict, bytes]:
+        self._need_user(user)
+        stored = self._get(KINDS[kinds], repo, user)
+        if branch in stored.branches:
+            raise HubHTTPError(409, f"Reference refs/heads/{branch} already exists")
+        start = (json.loads(body) if body else {}).get("startingPoint") or "main"
+        stored.branches[branch] = stored.resolve(start).oid
+        return _json(200, {})
+
+    def _lfs_batch(self, user, repo, body, prefix=None, **_) -> tuple[int, dict, bytes]:
+        self._need_user(user)
+        self._get("dataset" if prefix else "model", repo, user)
+        objects = []
+        for obj in json.loads(body)["objects"]:
+            entry = {"oid": obj["oid"], "size": obj["size"], "authenticated": True}
+            if obj["oid"] not in self.lfs_objects:
+                entry["actions"] = {"upload": {"href": f"{self.url}/lfs-upload/{obj['oid']}"}}
+            objects.append(entry)
+        return _json(200, {"transfer": "basic", "objects": objects}, "application/vnd.git-lfs+json")
+
+    def _lfs_put(self, oid, body, **_) -> tuple[int, dict, bytes]:
+        if hashlib.sha256(body).hexdigest() != oid:
+            raise HubHTTPError(400, f"uploaded content does not match sha256 {oid}")
+        self.lfs_objects[oid] = body
+        return 200, {"Content-Length": "0"}, b""
+
+    def _resolve(self, user, repo, revision, file, prefix=None, **_) -> tuple[int, dict, bytes]:
+        commit = self._get("dataset" if prefix else "model", repo, user).resolve(revision)
+        stored = commit.files.get(file)
+        if stored is None:
+            raise HubHTTPError(404, "Entry not found", "EntryNotFound")
+        headers = {"X-Repo-Commit": commit.oid, "Content-Length": str(len(stored.content)),
+                   "Content-Type": "application/octet-stream", "ETag": f'"{stored.git_sha1}"'}
+        if stored.lfs:
+            headers.update({"X-Linked-Etag": f'"{stored.sha256}"', "X-Linked-Size": str(len(stored.content))})
+        return 200, headers, stored.content
+
+
+def _is_lfs(path: str, size: int) -> bool:
+    return path.endswith(LFS_SUFFIXES) or size > LFS_THRESHOLD
+
+
+def _json(status: int, payload: dict, content_type: str = "application/json") -> tuple[int, dict, bytes]:
+    body = json.dumps(payload).encode()
+    return status, {"Content-Type": content_type, "Content-Length": str(len(body))}, body
+
+
+def _handler_for(hub: HubEmulator) -> type[BaseHTTPRequestHandler]:
+    class Handler(BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, format: str, *args) -> None:  # noqa: A002  (quiet: the test log stays readable)
+            pass
+
+        def _serve(self) -> None:
+            if hub.dead:
+                self.close_connection = True
+                return
+            url = urlsplit(self.path)
+            length = int(self.headers.get("Content-Length") or 0)
+            if hub._die is not None and self.command == hub._die[0] and hub._die[1] in url.path:
+                self.rfile.read(length // 2)
+                self._die()
+                return
+            body = self.rfile.read(length) if length else b""
+            try:
+                status, headers, payload = hub.handle(self.command, url.path, parse_qs(url.query), self.headers, body)
+            except HubHTTPError as e:
+                status, headers, payload = _json(e.status, {"error": e.message})
+                if e.code:
+                    headers["X-Error-Code"] = e.code
+                if e.extra.get("message"):
+                    headers["X-Error-Message"] = e.message
+            self.send_response(status)
+            for name, value in headers.items():
+                self.send_header(name, value)
+            self.end_headers()
+            if self.command != "HEAD":
+                self.wfile.write(payload)
+
+        def _die(self) -> None:
+            hub.dead = True
+            threading.Thread(target=lambda: (hub.server.shutdown(), hub.server.server_close()), daemon=True).start()
+            self.connection.shutdown(socket.SHUT_RDWR)
+            self.close_connection = True
+
+        do_GET = do_HEAD = do_POST = do_PUT = do_DELETE = _serve
+
+    return Handler

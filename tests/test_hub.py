@@ -1,0 +1,371 @@
+"""Hub round trips over real HTTP: the real huggingface_hub client, in real lerobot-train / lerobot-eval /
+lerobot-sd2ail processes, against the in-memory Hub of tests/hub_emulator.py. Checkpoints pushed by lerobot-train,
+synthetic pseudo-expert datasets out and back in, and the failures a user meets (unknown repo, no token, a server that
+dies mid-upload). Each download goes to a fresh, empty Hugging Face cache."""
+
+import contextlib
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from conftest import DEMO_REPO_ID, NETGUARD_LOG
+from hub_emulator import TOKEN, HubEmulator
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import make_policy
+from safetensors.torch import load_file, save_file
+from test_train import TINY
+
+from lerobot_sd2ail import synthetic
+from lerobot_sd2ail.cli import main
+from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
+from lerobot_sd2ail.datasets import DatasetValidationError, load_expert_arrays
+from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+from lerobot_sd2ail.synthetic import (
+    UNKNOWN_STEP,
+    PseudoExperts,
+    from_model_space,
+    read_pseudo_expert_dataset,
+    write_pseudo_expert_dataset,
+)
+
+BIN = Path(sys.executable).parent
+MODEL, BUFFER, SYNTH, SEEDED = "user/sd2ail-hopper", "user/hopper-buffer", "user/hopper-synth", "user/seeded"
+TRAIN = [a for a in TINY if "push_to_hub" not in a] + ["--policy.push_to_hub=true", "--dataset.episodes=[0]"]
+EVAL_LENGTH = "--env.episode_length=100"  # the same short evaluation in lerobot-train and lerobot-eval
+FRAME_KEYS = ("observation.state", "action", "confidence", "generated_at_step", "timestamp", "frame_index",
+              "episode_index", "index", "task_index")
+
+
+def hub_env(hub: HubEmulator, home: Path, token: bool = True) -> dict[str, str]:
+    """A process environment that talks to `hub`, with its own empty Hugging Face cache under `home`."""
+    env = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "HF_TOKEN", "HF_LEROBOT_HOME")}
+    env |= {"HF_ENDPOINT": hub.url, "HF_HOME": str(home), "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    return env | ({"HF_TOKEN": TOKEN} if token else {})
+
+
+def run(args: list, env: dict[str, str], check: bool = True) -> subprocess.CompletedProcess:
+    out = subprocess.run([str(a) for a in args], env=env, capture_output=True, text=True, timeout=600)
+    if check and out.returncode != 0:
+        raise AssertionError(out.stdout[-3000:] + out.stderr[-5000:])
+    return out
+
+
+def local_files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def error_line(result: subprocess.CompletedProcess) -> str:
+    """The one error line a failing lerobot-sd2ail prints last (after its progress bar), with no traceback."""
+    assert "Traceback" not in result.stderr, result.stderr[-3000:]
+    return result.stderr.strip().splitlines()[-1]
+
+
+@pytest.fixture(scope="module")
+def pushed(hopper_demos, hub, tmp_path_factory) -> tuple[Path, str]:
+    """A tiny real lerobot-train run with --policy.push_to_hub=true and the pseudo-expert export: (output dir, log)."""
+    out = tmp_path_factory.mktemp("push") / "run"
+    args = [*TRAIN, f"--dataset.repo_id={DEMO_REPO_ID}", f"--dataset.root={hopper_demos}", "--steps=80",
+            "--save_freq=80", "--eval_freq=80", "--eval.n_episodes=1", "--eval.batch_size=1", EVAL_LENGTH,
+            f"--output_dir={out}", f"--policy.repo_id={MODEL}", "--policy.pseudo_export=true",
+            f"--policy.pseudo_export_repo_id={BUFFER}"]
+    result = run([BIN / "lerobot-train", *args], hub_env(hub, tmp_path_factory.mktemp("hf")))
+    return out, result.stdout + result.stderr
+
+
+@pytest.fixture(scope="module")
+def synthesized(pushed, hub, tmp_path_factory) -> Path:
+    """`lerobot-sd2ail synthesize` from the pushed Hub id, pushed back as a dataset: the local dataset root."""
+    root = tmp_path_factory.mktemp("synth") / "hopper-synth"
+    run([BIN / "lerobot-sd2ail", "synthesize", f"--policy.path={MODEL}", "--num-samples", "300", "--repo-id", SYNTH,
+         "--root", root, "--seed", "1", "--push-to-hub"], hub_env(hub, tmp_path_factory.mktemp("hf")))
+    return root
+
+
+DOWNLOAD = f"""
+import json, sys, torch
+from pathlib import Path
+from huggingface_hub import hf_hub_download
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from safetensors.torch import load_file, save_file
+from lerobot_sd2ail import SD2AILPolicy
+
+out = Path(sys.argv[1])
+policy = SD2AILPolicy.from_pretrained({MODEL!r})
+save_file({{"action": policy.select_action({{"observation.state": load_file(sys.argv[2])["obs"]}})}}, out / "act")
+ds = LeRobotDataset({SYNTH!r})
+frames = [ds[i] for i in range(len(ds))]
+save_file({{k: torch.stack([f[k] for f in frames]) for k in {FRAME_KEYS!r}}}, out / "frames")
+files = {{"model_file": hf_hub_download({MODEL!r}, "model.safetensors"), "dataset_root": str(ds.root),
+          "actions": str(out / "act"), "frames": str(out / "frames")}}
+(out / "files.json").write_text(json.dumps(files))
+"""
+
+
+@pytest.fixture(scope="module")
+def downloaded(synthesized, hub, hopper_demos, tmp_path_factory) -> tuple[dict[str, str], Path]:
+    """One anonymous process with an empty cache: SD2AILPolicy.from_pretrained(MODEL) acting on 32 expert
+    observations, and every frame of LeRobotDataset(SYNTH). Returns (paths it wrote, its cache folder)."""
+    out, cache = tmp_path_factory.mktemp("download"), tmp_path_factory.mktemp("hf")
+    obs = torch.from_numpy(load_expert_arrays(DEMO_REPO_ID, hopper_demos).observations[:32])
+    save_file({"obs": obs}, str(out / "obs"))
+    run([sys.executable, "-c", DOWNLOAD, out, out / "obs"], hub_env(hub, cache, token=False))
+    return json.loads((out / "files.json").read_text()), cache
+
+
+@pytest.fixture(scope="module")
+def seeded_run(hopper_demos, hub, synthesized, tmp_path_factory):
+    """A run that seeds its pseudo buffer from SYNTH on a Hub that dies while the final model push commits."""
+    dying = HubEmulator().start()
+    dying.repos[("dataset", SYNTH)] = hub.repo("dataset", SYNTH)
+    dying.die_during("POST", f"/api/models/{SEEDED}/commit/")
+    out = tmp_path_factory.mktemp("seeded") / "run"
+    args = [*TRAIN, f"--dataset.repo_id={DEMO_REPO_ID}", f"--dataset.root={hopper_demos}", "--steps=60",
+            "--save_freq=60", "--eval_freq=0", f"--output_dir={out}", f"--policy.repo_id={SEEDED}",
+            f"--policy.pseudo_seed_dataset={SYNTH}", "--policy.pseudo_export=true"]
+    result = run([BIN / "lerobot-train", *args], hub_env(dying, tmp_path_factory.mktemp("hf")), check=False)
+    yield out, result, dying
+    dying.stop()
+
+
+def test_lerobot_train_pushes_weights_processors_and_a_rendered_card(pushed, hub):
+    out, log = pushed
+    local = out / "checkpoints" / "last" / "pretrained_model"
+    remote = hub.files("model", MODEL)
+    assert set(remote) == set(local_files(local)) | {"README.md", ".gitattributes"}
+    assert all(remote[name] == content for name, content in local_files(local).items())  # byte-identical
+    buffers = (out / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors").read_bytes()
+    stored = [path for repo in hub.repos.values() for commit in repo.commits.values() for path in commit.files]
+    assert not [p for p in stored if "sd2ail_state" in p or "training_state" in p or "buffers" in p]
+    assert buffers not in hub.lfs_objects.values()
+    card = remote["README.md"].decode()
+    assert "{{" not in card and "{%" not in card and "}}" not in card
+    summary = json.loads(remote["sd2ail_summary.json"])
+    avg = float(re.search(r"Suite overall aggregated: \{'avg_sum_reward': ([-0-9.e]+)", log).group(1))
+    frames = summary["expert"]["frames"]
+    for text in ("library_name: lerobot", f"datasets:\n- {DEMO_REPO_ID}", "# SD2AIL policy for Hopper-v5",
+                 "Li et al., 2025", f"`{DEMO_REPO_ID}`: 1 trajectory ({frames} frames; episodes [0])",
+                 "80 of 80 lerobot-train steps: 80 env steps", f"{summary['tau']:.6g} over {frames} frames",
+                 f"Average return **{avg:.2f}** over 1 episode (", "evaluation at step 80", "seed 3 + i",
+                 "| `--policy.use_pseudo_experts` | `true` |", "| `--policy.discriminator_type` | `diffusion` |",
+                 f'SD2AILPolicy.from_pretrained("{MODEL}")', f"lerobot-eval --policy.path={MODEL}", f"`{BUFFER}`"):
+        assert text in card, text
+    assert ("POST", "/api/validate-yaml") in hub.requests  # the card was validated by the endpoint, not huggingface.co
+
+
+def test_clean_download_gives_identical_weights_and_actions(pushed, downloaded, hopper_demos):
+    local = pushed[0] / "checkpoints" / "last" / "pretrained_model"
+    files, cache = downloaded
+    model_file = Path(files["model_file"])
+    assert model_file.is_relative_to(cache) and model_file.read_bytes() == (local / "model.safetensors").read_bytes()
+    obs = torch.from_numpy(load_expert_arrays(DEMO_REPO_ID, hopper_demos).observations[:32])
+    expected = SD2AILPolicy.from_pretrained(local).select_action({"observation.state": obs})
+    assert torch.equal(load_file(files["actions"])["action"], expected)
+
+
+def test_lerobot_eval_of_the_hub_id_reproduces_the_training_eval(pushed, hub, tmp_path):
+    run([BIN / "lerobot-eval", f"--policy.path={MODEL}", "--env.type=mujoco", "--env.task=Hopper-v5",
+         "--env.render_every=0", EVAL_LENGTH, "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+         "--seed=3", f"--output_dir={tmp_path / 'eval'}"], hub_env(hub, tmp_path / "hf", token=False))
+    assert (tmp_path / "hf" / "hub" / f"models--{MODEL.replace('/', '--')}").is_dir()  # downloaded, not local
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    train_avg = float(re.search(r"Suite overall aggregated: \{'avg_sum_reward': ([-0-9.e]+)", pushed[1]).group(1))
+    assert info["overall"]["n_episodes"] == 1
+    assert info["overall"]["avg_sum_reward"] == pytest.approx(train_avg, rel=1e-6)  # same seed, same weights
+
+
+def test_pseudo_experts_exported_at_checkpoints_and_pushed(pushed, hub):
+    out = pushed[0]
+    final, at_checkpoint = out / "pseudo_experts", out / "checkpoints" / "last" / "pseudo_experts"
+    remote = hub.files("dataset", BUFFER)
+    assert remote.pop(".gitattributes") and remote == local_files(final)
+    assert set(hub.repo("dataset", BUFFER).tags) == {"v3.0"}
+    data = read_pseudo_expert_dataset(final, "Hopper-v5")
+    state = load_file(str(out / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"))
+    policy = SD2AILPolicy.from_pretrained(out / "checkpoints" / "last" / "pretrained_model")
+    info = state["pseudo.info"]
+    expected = from_model_space(policy, state["pseudo.data"], info[:, 0], info[:, 1])
+    assert len(data) == len(expected) > 0
+    for field in ("observations", "actions", "confidence", "generated_at_step"):
+        np.testing.assert_array_equal(getattr(data, field), getattr(expected, field))
+        np.testing.assert_array_equal(getattr(read_pseudo_expert_dataset(at_checkpoint, "Hopper-v5"), field),
+                                      getattr(data, field))
+    assert 50 <= data.generated_at_step.min() <= data.generated_at_step.max() <= 80  # updates start at step 50
+    card = (final / "README.md").read_text()
+    assert "not time series" in card and "{{" not in card and f"| Frames | {len(data)} in 1 storage chunk |" in card
+
+
+def test_synthesize_from_a_hub_id_and_push(synthesized, hub):
+    meta = json.loads((synthesized / "meta" / "sd2ail.json").read_text())
+    summary = json.loads(hub.files("model", MODEL)["sd2ail_summary.json"])
+    assert meta["source"] == f"`{MODEL}@{hub.repo('model', MODEL).branches['main']}`"
+    assert meta["tau"] == summary["tau"] and meta["frames"] == 300 and meta["candidates"] >= 300
+    data = read_pseudo_expert_dataset(synthesized, "Hopper-v5")
+    assert len(data) == 300 and (data.confidence > meta["tau"]).all() and (data.generated_at_step == 80).all()
+    remote = hub.files("dataset", SYNTH)
+    assert {k: v for k, v in remote.items() if k != ".gitattributes"} == local_files(synthesized)
+    assert set(hub.repo("dataset", SYNTH).tags) == {"v3.0"}
+    card = remote["README.md"].decode()
+    for text in ("independent diffusion samples, not time series", f"{meta['tau']:.6g} (mean D of the checkpoint's",
+                 f"{meta['candidates']} → 300", "| `generated_at_step` (min – max) | 80 – 80 |", f'("{SYNTH}")'):
+        assert text in card, text
+    assert "{{" not in card
+
+
+def test_lerobot_dataset_loads_identical_frames_from_the_hub(synthesized, downloaded):
+    files, cache = downloaded
+    assert Path(files["dataset_root"]).is_relative_to(cache)
+    remote = load_file(files["frames"])
+    ds = LeRobotDataset(SYNTH, root=synthesized)
+    frames = [ds[i] for i in range(len(ds))]
+    assert len(frames) == 300
+    for key in FRAME_KEYS:
+        assert torch.equal(remote[key], torch.stack([f[key] for f in frames])), key
+
+
+def test_synthesize_from_a_local_checkpoint(pushed, synthesized, tmp_path, capsys):
+    checkpoint = pushed[0] / "checkpoints" / "last"
+    root = tmp_path / "local-synth"
+    argv = ["synthesize", "--policy.path", str(checkpoint), "--num-samples", "50", "--repo-id", "local/s",
+            "--seed", "1"]
+    assert main([*argv, "--root", str(root)]) == 0
+    local, from_hub = (read_pseudo_expert_dataset(r, "Hopper-v5") for r in (root, synthesized))
+    for field in ("observations", "actions", "confidence"):  # same weights, seed and batches: the same samples
+        np.testing.assert_array_equal(getattr(local, field), getattr(from_hub, field)[:50])
+    source = json.loads((root / "meta" / "sd2ail.json").read_text())["source"]
+    assert source == f"`{(checkpoint / 'pretrained_model').resolve()}`"
+    capsys.readouterr()
+    assert main([*argv, "--root", str(tmp_path / "none"), "--tau", "2", "--max-candidates", "2048"]) == 2
+    assert "error: only 0 of 50 samples had D > tau = 2 after 2048 candidates" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
+
+
+def test_a_run_seeds_its_pseudo_buffer_from_a_hub_dataset(seeded_run, synthesized):
+    out, result, _ = seeded_run
+    assert f"seeded 300 pseudo-experts from {SYNTH}" in result.stdout + result.stderr
+    exported = read_pseudo_expert_dataset(out / "checkpoints" / "last" / "pseudo_experts", "Hopper-v5")
+    source = read_pseudo_expert_dataset(synthesized, "Hopper-v5")
+    assert len(exported) > 300 and (exported.generated_at_step[:300] == UNKNOWN_STEP).all()
+    assert (exported.generated_at_step[300:] >= 50).all()
+    np.testing.assert_array_equal(exported.confidence[:300], source.confidence)
+    np.testing.assert_allclose(exported.observations[:300], source.observations, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(exported.actions[:300], source.actions, rtol=1e-5, atol=1e-5)
+
+
+def test_server_dying_mid_upload_is_a_clear_error_and_keeps_local_files(seeded_run):
+    out, result, dying = seeded_run
+    assert result.returncode != 0 and dying.dead
+    last = result.stderr.strip().splitlines()[-1]
+    assert re.fullmatch(rf"lerobot_sd2ail\.hub\.HubError: cannot push model {SEEDED}: lost the connection to "
+                        rf"{re.escape(dying.url)} \(ConnectionError\); the local files at {re.escape(str(out))} are "
+                        r"intact", last), last
+    assert [c.message for c in dying.repo("model", SEEDED).commits.values()] == ["initial commit"]
+    model = out / "checkpoints" / "last" / "pretrained_model"
+    assert load_file(str(model / "model.safetensors")) and SD2AILPolicy.from_pretrained(model) is not None
+
+
+def test_unknown_repo_is_a_clear_error(hub, tmp_path):
+    result = run([BIN / "lerobot-sd2ail", "synthesize", "--policy.path=user/no-such-model", "--num-samples", "10",
+                  "--repo-id", "user/x", "--root", tmp_path / "x"], hub_env(hub, tmp_path / "hf"), check=False)
+    assert result.returncode == 1
+    assert error_line(result) == (f"error: cannot download model user/no-such-model: the repository does not exist "
+                                  f"on {hub.url} (check the id; a private repo needs a token)")
+    assert not (tmp_path / "x").exists()
+
+
+def test_missing_token_is_a_clear_error_and_keeps_the_dataset(pushed, hub, tmp_path):
+    root = tmp_path / "kept"
+    result = run([BIN / "lerobot-sd2ail", "synthesize", f"--policy.path={pushed[0] / 'checkpoints' / 'last'}",
+                  "--num-samples", "20", "--repo-id", "user/no-token", "--root", root, "--push-to-hub"],
+                 hub_env(hub, tmp_path / "hf", token=False), check=False)
+    assert result.returncode == 1
+    assert error_line(result) == ("error: cannot push dataset user/no-token: no Hugging Face token (set HF_TOKEN or "
+                                  f"run `hf auth login`); the local files at {root} are intact")
+    assert len(read_pseudo_expert_dataset(root, "Hopper-v5")) == 20 and hub.repo("dataset", "user/no-token") is None
+
+
+def test_seed_dataset_is_validated_against_the_task(hopper_demos, tmp_path):
+    rng = np.random.default_rng(0)
+    walker = PseudoExperts(rng.normal(size=(8, 17)).astype(np.float32), rng.uniform(-1, 1, (8, 6)).astype(np.float32),
+                           np.full(8, 0.5, np.float32), np.zeros(8, np.int64))
+    provenance = {"generated_by": "a test", "source": "random numbers"}
+    write_pseudo_expert_dataset(walker, "local/walker", tmp_path / "walker", "Walker2d-v5", {}, provenance)
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    for seed, message in ((tmp_path / "walker", "observation.state has dim 17 but Hopper-v5 observations have dim 11"),
+                          (hopper_demos, "is not an SD2AIL pseudo-expert dataset")):
+        config = SD2AILConfig(device="cpu", env_task="Hopper-v5", pseudo_seed_dataset=str(seed))
+        with pytest.raises(DatasetValidationError, match=message):
+            make_policy(config, ds_meta=meta)
+
+
+def test_the_network_guard_blocks_and_reports_non_local_hosts():
+    before = os.path.getsize(NETGUARD_LOG)
+    try:
+        with pytest.raises(OSError, match="network guard: resolving 'huggingface.co' blocked"):
+            socket.getaddrinfo("huggingface.co", 443)
+        with socket.socket() as sock, pytest.raises(OSError, match=r"network guard: connecting to \('192.0.2.1'"):
+            sock.connect(("192.0.2.1", 443))
+        code = "import urllib.request\nurllib.request.urlopen('https://huggingface.co/api/models', timeout=5)"
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        assert result.returncode != 0 and "network guard: resolving 'huggingface.co' blocked" in result.stderr
+        with open(NETGUARD_LOG) as f:
+            f.seek(before)
+            attempts = f.read().splitlines()
+        assert len(attempts) == 3 and len({line.split(":")[0] for line in attempts}) == 2  # this process and the child
+    finally:
+        with open(NETGUARD_LOG, "r+") as f:
+            f.truncate(before)  # these attempts were on purpose: the per-test check must not fail this test
+
+
+def test_state_only_writes_give_the_files_of_lerobots_own_writer(tmp_path, monkeypatch):
+    rng = np.random.default_rng(1)
+    data = PseudoExperts(rng.normal(size=(1200, 11)).astype(np.float32), rng.uniform(-1, 1, (1200, 3)).astype(
+        np.float32), rng.uniform(0.5, 1, 1200).astype(np.float32), rng.integers(0, 99, 1200))
+    monkeypatch.setattr(synthetic, "FRAMES_PER_EPISODE", 500)  # three storage episodes
+    provenance = {"generated_by": "a test", "source": "random numbers"}
+    write_pseudo_expert_dataset(data, "local/fast", tmp_path / "fast", "Hopper-v5", {}, provenance)
+    monkeypatch.setattr(synthetic, "state_only_writes", contextlib.nullcontext)  # LeRobot's per-frame embed_images
+    write_pseudo_expert_dataset(data, "local/fast", tmp_path / "stock", "Hopper-v5", {}, provenance)
+    fast, stock = local_files(tmp_path / "fast"), local_files(tmp_path / "stock")
+    parquet = "data/chunk-000/file-000.parquet"
+    assert fast.keys() == stock.keys() and all(fast[k] == stock[k] for k in fast if k != parquet)
+    tables = [pq.read_table(tmp_path / name / parquet) for name in ("fast", "stock")]
+    assert tables[0].equals(tables[1]) and tables[0].schema.remove_metadata() == tables[1].schema.remove_metadata()
+    info = [json.loads(t.schema.metadata[b"huggingface"]) for t in tables]
+    assert "fingerprint" not in info[0] and info[0]["info"] == info[1]["info"]  # stock adds a random cache fingerprint
+    assert LeRobotDataset("local/fast", root=tmp_path / "fast").meta.total_episodes == 3
+    loaded = read_pseudo_expert_dataset(tmp_path / "fast", "Hopper-v5")
+    for field in ("observations", "actions", "confidence", "generated_at_step"):
+        np.testing.assert_array_equal(getattr(loaded, field), getattr(data, field))
+
+
+LIVE_REPO = os.environ.get("SD2AIL_LIVE_HUB_REPO")  # opt-in: a dataset repo id this test creates, checks and deletes
+
+
+@pytest.mark.skipif(not (LIVE_REPO and os.environ.get("HF_TOKEN")),
+                    reason="live Hub test: needs network, HF_TOKEN and SD2AIL_LIVE_HUB_REPO=<you>/<new dataset id>")
+def test_live_hub_dataset_round_trip(tmp_path):
+    """The same push and LeRobotDataset download against the real Hub (Xet-enabled repos: the path offline tests miss)."""
+    rng = np.random.default_rng(2)
+    data = PseudoExperts(rng.normal(size=(50, 11)).astype(np.float32), rng.uniform(-1, 1, (50, 3)).astype(np.float32),
+                         rng.uniform(0.5, 1, 50).astype(np.float32), np.zeros(50, np.int64))
+    root = write_pseudo_expert_dataset(data, LIVE_REPO, tmp_path / "live", "Hopper-v5", {},
+                                       {"generated_by": "the live Hub test", "source": "random numbers"})
+    code = (
+        "import sys, numpy as np\nfrom pathlib import Path\nfrom huggingface_hub import HfApi\n"
+        "from lerobot.datasets.lerobot_dataset import LeRobotDataset\nfrom lerobot_sd2ail.hub import push_dataset\n"
+        f"repo = {LIVE_REPO!r}\npush_dataset(Path(sys.argv[1]), repo, private=True)\n"
+        "try:\n    ds = LeRobotDataset(repo)\n"
+        "    np.save(sys.argv[2], np.stack([ds[i]['observation.state'].numpy() for i in range(len(ds))]))\n"
+        "finally:\n    HfApi().delete_repo(repo, repo_type='dataset')\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "HF_ENDPOINT", "SD2AIL_NETGUARD_LOG")}
+    run([sys.executable, "-c", code, root, tmp_path / "obs.npy"], env | {"HF_HOME": str(tmp_path / "hf")})
+    np.testing.assert_array_equal(np.load(tmp_path / "obs.npy"), data.observations)
