@@ -314,7 +314,7 @@ def test_bf16_inference_matches_float32_within_estimator_noise():
         torch.manual_seed(1)
         d16 = diff.confidence(x0)
         samples = diff.sample(64)
-    assert d16.dtype == torch.float32 and (d16 - d32).abs().max() < 5e-3
+    assert d16.dtype == torch.float32 and 0 < (d16 - d32).abs().max() < 5e-3  # bf16 did run, and barely moved D
     assert samples.dtype == torch.float32 and samples[:, 11:].abs().max() <= 3.0
 
 
