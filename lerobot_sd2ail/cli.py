@@ -21,11 +21,11 @@ from lerobot.utils.random_utils import set_seed
 from tqdm import tqdm
 
 from lerobot_sd2ail.bench import add_bench
+from lerobot_sd2ail.converters import convert_dataset
 from lerobot_sd2ail.datasets import (
     DatasetValidationError,
     Trajectories,
     check_new_root,
-    convert_dataset,
     read_sd2ail_metadata,
     task_info,
     write_expert_dataset,
