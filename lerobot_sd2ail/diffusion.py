@@ -136,8 +136,8 @@ class GaussianDiffusion(nn.Module):
             "posterior_c0": betas * alpha_bar_prev.sqrt() / (1.0 - alpha_bar),
             "posterior_ct": (1.0 - alpha_bar_prev) * alphas.sqrt() / (1.0 - alpha_bar),
         }
-        for name, value in schedule.items():
-            self.register_buffer(name, value.float(), persistent=False)
+        for name in ("betas", "sqrt_alpha_bar", "sqrt_one_minus_alpha_bar"):  # indexed per row by q_sample
+            self.register_buffer(name, schedule[name].float(), persistent=False)
         self._floats = {name: value.float().tolist() for name, value in schedule.items()}  # scalars for sampling
 
     def _inference(self) -> AbstractContextManager:
