@@ -111,9 +111,11 @@ class SD2AILPolicy(PreTrainedPolicy):
         return (2.0 * (action - self.action_low) / (self.action_high - self.action_low) - 1.0).clamp(-1.0, 1.0)
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Deterministic tanh(mean) action in the env's bounds (evaluation)."""
-        return self.to_env_action(self.sac.actor.deterministic(self.normalize_obs(batch[OBS_STATE])))
+    def select_action(self, batch: dict[str, Tensor], deterministic: bool = True, **kwargs) -> Tensor:
+        """tanh(mean) action in the env's bounds (evaluation), or a ~ pi(.|s) if not `deterministic`."""
+        obs = self.normalize_obs(batch[OBS_STATE])
+        action = self.sac.actor.deterministic(obs) if deterministic else self.sac.actor.sample(obs)[0]
+        return self.to_env_action(action)
 
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         return self.select_action(batch)[:, None]

@@ -9,8 +9,13 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import DEMO_REPO_ID
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from safetensors.torch import load_file
+
+from lerobot_sd2ail.datasets import read_sd2ail_metadata
+from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
@@ -71,6 +76,29 @@ def test_lerobot_eval_on_the_checkpoint(trained: Path, tmp_path: Path):
     rewards = info["per_task"][0]["metrics"]["sum_rewards"]
     assert info["overall"]["n_episodes"] == 2 and len(rewards) == 2
     assert info["overall"]["avg_sum_reward"] == pytest.approx(sum(rewards) / 2)
+
+
+def test_record_from_the_checkpoint(trained: Path, tmp_path: Path):
+    """`record --deterministic` replays tanh(mean) actions; without it the recorder samples a ~ pi(.|s)."""
+    model = trained / "checkpoints" / "last" / "pretrained_model"
+    policy = SD2AILPolicy.from_pretrained(model)
+    columns = {}
+    for name, flag in (("deterministic", ["--deterministic"]), ("sampled", [])):
+        root = tmp_path / name
+        out = subprocess.run(
+            [str(BIN / "lerobot-sd2ail"), "record", "--policy", str(model), "--task", "Hopper-v5", "--episodes", "1",
+             "--max-steps", "20", "--seed", "5", "--repo-id", "local/recorded", "--root", str(root), *flag],
+            env=ENV, capture_output=True, text=True, timeout=600,
+        )
+        assert out.returncode == 0, out.stderr[-4000:]
+        columns[name] = LeRobotDataset("local/recorded", root=root).hf_dataset.with_format("torch")[:]
+        assert read_sd2ail_metadata(root)["source"]["deterministic"] is bool(flag)
+    det = columns["deterministic"]
+    expected = policy.select_action({"observation.state": det["observation.state"]})
+    torch.testing.assert_close(det["action"], expected, rtol=0, atol=1e-6)
+    sampled = columns["sampled"]
+    assert not torch.allclose(sampled["action"][0], det["action"][0])  # same reset seed, same first observation
+    torch.testing.assert_close(sampled["observation.state"][0], det["observation.state"][0], rtol=0, atol=0)
 
 
 def test_resume_is_exact(hopper_demos, tmp_path: Path):

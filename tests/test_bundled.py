@@ -1,0 +1,45 @@
+"""The bundled expert checkpoints and their recorded demonstrations (`data/`) load back and agree with each other."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from lerobot_sd2ail.cli import load_policy
+from lerobot_sd2ail.datasets import read_sd2ail_metadata, validate_expert_dataset
+from lerobot_sd2ail.envs import make_task_env
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+BUNDLED = [  # (task, expert checkpoint, demonstrations, the issue's target return)
+    ("Hopper-v5", "experts/hopper", "hopper_expert", 3000.0),
+]
+REPLAY_STEPS = 200
+
+
+@pytest.mark.parametrize("task, expert, demos, target", BUNDLED, ids=[b[0] for b in BUNDLED])
+def test_bundled_demos_replay_from_the_bundled_expert(task: str, expert: str, demos: str, target: float):
+    """16 episodes with their returns; episode 0 is what the checkpoint does from `reset(seed)`, frame for frame."""
+    root = DATA / demos
+    meta = read_sd2ail_metadata(root)
+    assert meta["task"] == task and meta["source"] == {"type": "policy", "policy": f"data/{expert}",
+                                                       "deterministic": True}
+    dataset = LeRobotDataset(f"local/{demos}", root=root)
+    validate_expert_dataset(dataset, task)
+    assert dataset.meta.total_episodes == 16 == len(meta["episode_returns"])
+    frames = dataset.hf_dataset.with_format("numpy")[:]
+    first = frames["episode_index"] == 0
+    np.testing.assert_allclose(frames["next.reward"][first].sum(), meta["episode_returns"][0], rtol=1e-5)
+    returns = np.asarray(meta["episode_returns"])
+    checked = json.loads((DATA / expert / "expert.json").read_text())
+    assert returns.mean() >= target and checked["eval"]["mean"] >= target and checked["task"] == task
+
+    policy = load_policy(str(DATA / expert), task, deterministic=True)
+    env = make_task_env(task)
+    obs, _ = env.reset(seed=meta["seed"])
+    for t in range(REPLAY_STEPS):
+        np.testing.assert_array_equal(obs.astype(np.float32), frames["observation.state"][first][t])
+        action = policy(obs)
+        np.testing.assert_array_equal(action, frames["action"][first][t])
+        obs, *_ = env.step(action)
