@@ -55,7 +55,9 @@ class NoisePredictor(nn.Module):
     """eps_phi(x_t, t) = MLP(cat(x_t, temb(t))): the reference's time-embedded Mish MLP (not a UNet).
 
     t takes only T values, so the first layer's time half plus its bias is a (T, hidden) table computed once per
-    call: W [x_t; temb(t)] + b = W_x x_t + (W_t temb(t) + b). Same parameters and result, less work per row.
+    call: W [x_t; temb(t)] + b = W_x x_t + (W_t temb(t) + b) = [W_x, table^T] [x_t; onehot(t)]. Same parameters and
+    result, less work per row; the one-hot form selects each row's table entry inside the matmul (3x faster on CPU
+    than gathering a (rows, hidden) bias).
     """
 
     def __init__(self, x_dim: int, steps: int, hidden_dim: int = 256, num_layers: int = 3, time_dim: int = 16):
@@ -74,6 +76,7 @@ class NoisePredictor(nn.Module):
             in_dim = hidden_dim
         layers.append(nn.Linear(hidden_dim, x_dim))
         self.mid = nn.Sequential(*layers)
+        self.register_buffer("onehot", torch.eye(steps), persistent=False)
 
     def time_table(self) -> Tensor:
         """(T, hidden): the first layer's time half plus its bias, W_t temb(t) + b, for every step t."""
@@ -84,7 +87,11 @@ class NoisePredictor(nn.Module):
     def forward(self, x_t: Tensor, t: Tensor | int, table: Tensor | None = None) -> Tensor:
         """Noise prediction for rows x_t at steps t (per-row steps, or one int for all rows)."""
         table = self.time_table() if table is None else table
-        h = torch.addmm(table[t], x_t, self.mid[0].weight[:, : self.x_dim].t())
+        w_x = self.mid[0].weight[:, : self.x_dim].t()
+        if isinstance(t, int):
+            h = torch.addmm(table[t], x_t, w_x)
+        else:
+            h = torch.cat([x_t, self.onehot.index_select(0, t)], 1) @ torch.cat([w_x, table], 0)
         return self.mid[1:](h)
 
 

@@ -299,7 +299,12 @@ def test_noise_predictor_time_table_equals_the_concatenated_input():
     diff = GaussianDiffusion(5, slice(3, 5), steps=6, hidden_dim=16)
     model, x, t = diff.eps_model, torch.randn(9, 5), torch.randint(0, 6, (9,))
     naive = model.mid(torch.cat([x, model.time_mlp(t)], dim=-1))  # eps_phi([x_t; temb(t)])
-    assert torch.allclose(model(x, t), naive, atol=1e-6)
+    ours = model(x, t)
+    assert torch.allclose(ours, naive, atol=1e-6)
+    params = list(model.parameters())
+    for g_ours, g_naive in zip(torch.autograd.grad(ours.square().sum(), params),
+                               torch.autograd.grad(naive.square().sum(), params), strict=True):
+        assert torch.allclose(g_ours, g_naive, atol=1e-5)  # the same gradients reach every parameter
     assert torch.allclose(model(x, 4), model.mid(torch.cat([x, model.time_mlp(torch.full((9,), 4))], -1)), atol=1e-6)
 
 
