@@ -2,7 +2,7 @@
 default discriminator width (256), one torch thread. Target (issue 5): >= 200k admitted samples per minute.
 
 Unless --policy.path names a checkpoint, a short real SD2AIL run makes one (lerobot-train with
-configs/sd2ail_hopper.json on data/hopper_scripted, kept in outputs/bench_synthesize/ and reused). Then:
+configs/sd2ail_hopper.json on episode 0 of data/hopper_expert, kept in outputs/bench_synthesize/ and reused). Then:
 1. in-process, per candidate batch size: the sampling + D > tau filter rate of `synthetic.sample_checkpoint`;
 2. the end-to-end `lerobot-sd2ail synthesize` command (start-up, sampling, writing the LeRobotDataset), timed.
 Prints a table and writes a JSON.
@@ -26,9 +26,9 @@ from pathlib import Path
 import torch
 
 BIN = Path(sys.executable).parent
-RUN_DIR = Path("outputs/bench_synthesize/run")
-TRAIN = ["--config_path=configs/sd2ail_hopper.json", "--dataset.repo_id=local/hopper_scripted",
-         "--dataset.root=data/hopper_scripted", "--policy.warmup_steps=1000", "--steps=3000", "--eval_freq=0",
+RUN_DIR = Path("outputs/bench_synthesize/hopper_expert_run")
+TRAIN = ["--config_path=configs/sd2ail_hopper.json", "--dataset.repo_id=local/hopper_expert",
+         "--dataset.root=data/hopper_expert", "--dataset.episodes=[0]", "--policy.warmup_steps=1000", "--steps=3000", "--eval_freq=0",
          "--save_freq=3000", "--policy.log_freq=1000", "--log_freq=1000"]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 

@@ -107,12 +107,13 @@ def markdown_table(results: dict) -> str:
               "statistics, actions in [-1, 1]) of the pseudo-expert buffer and of the random warm-up transitions; "
               "corr: Pearson correlation of the surrogate and the env reward on the agent batch of an update. Each "
               "seed's mean over its last 5 logged values, then the mean over seeds."), "",
-             ("| task | trajectories | variant | seeds (done) | last step | paper protocol | × expert | final return "
+             ("| task | trajectories | variant | seeds evaluated / done / planned | last step | paper protocol | × expert | final return "
               "| × expert | FD pseudo–real | FD random–real | reward–env corr |"),
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["table"]:
         lines.append(
-            f"| {row['env']} | {row['trajectories']} | {row['variant']} | {row['seeds']} ({row['done']}) "
+            f"| {row['env']} | {row['trajectories']} | {row['variant']} "
+            f"| {row['evaluated_seeds']} / {row['done']} / {row['seeds']} "
             f"| {row['last_step'] if row['last_step'] is not None else '–'} "
             f"| {_cell(row.get('paper'), row.get('paper_std'))} | {_cell(row.get('paper_fraction'), fmt='.3f')} "
             f"| {_cell(row.get('final'), row.get('final_std'))} | {_cell(row.get('final_fraction'), fmt='.3f')} "

@@ -36,6 +36,7 @@ from lerobot_sd2ail.datasets import (
     task_info,
     validate_expert_dataset,
 )
+from lerobot_sd2ail.online import tune_allocator
 from lerobot_sd2ail.pseudo_experts import synthesize
 
 if TYPE_CHECKING:
@@ -111,6 +112,7 @@ def sample_checkpoint(
     Returns the admitted samples and the number of candidates drawn. Fails (nothing returned) after `max_candidates`
     (default 100 x num_samples) candidates.
     """
+    tune_allocator()  # every batch frees and re-allocates the same activations
     disc = policy.discriminator
     limit = max_candidates or 100 * num_samples
     rows, confidences, candidates, admitted = [], [], 0, 0

@@ -234,7 +234,7 @@ def test_table_and_plots_from_the_json(bench: dict):
         paper, final = smoothed_max(curve), float(np.mean(curve[-5:]))
         row = next(line for line in table.splitlines() if line.startswith(f"| Hopper-v5 | 1 | {label} |"))
         cells = [c.strip() for c in row.strip("|").split("|")]
-        assert cells[3:9] == ["1 (1)", "200", f"{paper:.1f} ± 0.0", f"{paper / expert:.3f}", f"{final:.1f} ± 0.0",
+        assert cells[3:9] == ["1 / 1 / 1", "200", f"{paper:.1f} ± 0.0", f"{paper / expert:.3f}", f"{final:.1f} ± 0.0",
                               f"{final / expert:.3f}"]
     for name in ("curves_hopper_traj1.png", "analysis_hopper_traj1.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
