@@ -3,11 +3,12 @@ default discriminator width (256), one torch thread. Target (issue 5): >= 200k a
 
 Unless --policy.path names a checkpoint, a short real SD2AIL run makes one (lerobot-train with
 configs/sd2ail_hopper.json on episode 0 of data/hopper_expert, kept in outputs/bench_synthesize/ and reused). Then:
-1. in-process, per candidate batch size: the sampling + D > tau filter rate of `synthetic.sample_checkpoint`;
+1. in-process, per candidate batch size, over a fixed candidate budget: the sampling + D > tau filter rate;
 2. the end-to-end `lerobot-sd2ail synthesize` command (start-up, sampling, writing the LeRobotDataset), timed.
 Prints a table and writes a JSON.
 
-usage: python benchmarks/bench_synthesize.py [--policy.path DIR] [--num-samples 20000] [--out FILE]
+usage: python benchmarks/bench_synthesize.py [--policy.path DIR] [--candidates 200000] [--num-samples 20000]
+       [--out FILE]
 Run it on a quiet machine: other processes on these 2 vCPUs slow every number here by up to 2x.
 """
 
@@ -28,8 +29,9 @@ import torch
 BIN = Path(sys.executable).parent
 RUN_DIR = Path("outputs/bench_synthesize/hopper_expert_run")
 TRAIN = ["--config_path=configs/sd2ail_hopper.json", "--dataset.repo_id=local/hopper_expert",
-         "--dataset.root=data/hopper_expert", "--dataset.episodes=[0]", "--policy.warmup_steps=1000", "--steps=3000", "--eval_freq=0",
-         "--save_freq=3000", "--policy.log_freq=1000", "--log_freq=1000"]
+         "--dataset.root=data/hopper_expert", "--dataset.episodes=[0]", "--policy.warmup_steps=1000", "--steps=3000",
+         "--eval_freq=0", "--save_freq=3000", "--policy.log_freq=1000", "--log_freq=1000"]
+MAX_CANDIDATES = 50_000_000  # the end-to-end command's cap (about an hour here); its sample count keeps it ~1 minute
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -47,34 +49,41 @@ def checkpoint(path: Path | None) -> Path:
     return last
 
 
-def sampling_rate(path: Path, batch_size: int, samples: int, precision: str | None) -> dict[str, float]:
-    """Admitted samples and candidates per minute of sample_checkpoint (sampling + all-T confidence + filter)."""
+def sampling_rate(path: Path, batch_size: int, candidates: int, precision: str | None) -> dict[str, float]:
+    """Candidates and admitted samples per minute of the synthesis loop (reverse diffusion + all-T D + D > tau) over
+    a fixed candidate budget: the admission rate of a checkpoint can be far below 1 %, so a fixed number of admitted
+    samples would make the run time unbounded."""
     from lerobot.configs.policies import PreTrainedConfig
 
     from lerobot_sd2ail.hub import read_summary
     from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-    from lerobot_sd2ail.synthetic import sample_checkpoint
+    from lerobot_sd2ail.online import tune_allocator
+    from lerobot_sd2ail.pseudo_experts import synthesize
 
     config = PreTrainedConfig.from_pretrained(path)
     if precision is not None:
         config.disc_inference_precision = precision
     policy = SD2AILPolicy.from_pretrained(path, config=config)
     tau = read_summary(path)["tau"]
+    tune_allocator()  # as sample_checkpoint does
     torch.manual_seed(0)
-    sample_checkpoint(policy, batch_size, tau, 0, batch_size, progress=False)  # warm-up
+    synthesize(policy.discriminator, batch_size, None, tau)  # warm-up
+    batches = -(-candidates // batch_size)
     start = time.perf_counter()
-    data, candidates = sample_checkpoint(policy, samples, tau, 0, batch_size, progress=False)
+    admitted = sum(int(synthesize(policy.discriminator, batch_size, None, tau).admitted.sum()) for _ in range(batches))
     seconds = time.perf_counter() - start
+    drawn = batches * batch_size
     return {"batch_size": batch_size, "precision": precision or config.disc_inference_precision, "seconds": seconds,
-            "admitted_per_min": len(data) / seconds * 60, "candidates_per_min": candidates / seconds * 60,
-            "admission_rate": len(data) / candidates, "tau": tau}
+            "admitted_per_min": admitted / seconds * 60, "candidates_per_min": drawn / seconds * 60,
+            "admission_rate": admitted / drawn, "candidates": drawn, "tau": tau}
 
 
 def end_to_end(path: Path, samples: int) -> dict[str, float | str]:
     """Wall time of the real command, writing a LeRobotDataset of `samples` admitted frames."""
     with tempfile.TemporaryDirectory() as tmp:
         command = [str(BIN / "lerobot-sd2ail"), "synthesize", f"--policy.path={path}", "--num-samples", str(samples),
-                   "--repo-id", "local/bench-synthesize", "--root", f"{tmp}/synth"]
+                   "--max-candidates", str(MAX_CANDIDATES), "--repo-id", "local/bench-synthesize",
+                   "--root", f"{tmp}/synth"]
         start = time.perf_counter()
         out = subprocess.run(command, env=ENV, capture_output=True, text=True)
         seconds = time.perf_counter() - start
@@ -88,17 +97,19 @@ def end_to_end(path: Path, samples: int) -> dict[str, float | str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy.path", dest="policy_path", type=Path, help="SD2AIL checkpoint (default: train one)")
-    parser.add_argument("--num-samples", type=int, default=20_000, help="admitted samples per measurement")
+    parser.add_argument("--candidates", type=int, default=200_000, help="candidates per in-process measurement")
+    parser.add_argument("--num-samples", type=int, default=20_000,
+                        help="admitted samples for the end-to-end command (fewer if that would take over a minute)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/synthesize.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     path = checkpoint(args.policy_path)
     config = json.loads((path / "config.json").read_text())
     precisions = [None] + (["float32"] if "disc_inference_precision" in config else [])
-    rates = [sampling_rate(path, batch, args.num_samples, precision)
+    rates = [sampling_rate(path, batch, args.candidates, precision)
              for precision in precisions for batch in (256, 1024)]
     torch.set_num_threads(2)  # `synthesize --threads 2`: a standalone command may use both cores of this machine
-    two_threads = {**sampling_rate(path, 1024, args.num_samples, None), "threads": 2}
+    two_threads = {**sampling_rate(path, 1024, args.candidates, None), "threads": 2}
     torch.set_num_threads(1)
     print(f"checkpoint {path}: disc_hidden_dim={config['disc_hidden_dim']}, T={config['diffusion_steps']}, "
           f"tau={rates[0]['tau']:.4f}; 1 torch thread; load average {os.getloadavg()[0]:.2f}")
@@ -108,8 +119,9 @@ def main() -> None:
               f"{r['candidates_per_min']:>15,.0f} {r['admission_rate']:>9.1%}")
     print(f"{two_threads['precision']:>10} {1024:>6} {two_threads['admitted_per_min']:>13,.0f} "
           f"{two_threads['candidates_per_min']:>15,.0f} {two_threads['admission_rate']:>9.1%}  (2 torch threads)")
-    e2e = end_to_end(path, args.num_samples)
-    print(f"end to end: {e2e['command']}\n  {e2e['seconds']:.1f} s for {args.num_samples} samples = "
+    samples = min(args.num_samples, max(100, int(max(r["admitted_per_min"] for r in rates))))
+    e2e = end_to_end(path, samples)
+    print(f"end to end: {e2e['command']}\n  {e2e['seconds']:.1f} s for {samples} samples = "
           f"{e2e['admitted_per_min']:,.0f} admitted/min (start-up and dataset writing included)")
     report = {"benchmark": "synthesize", "target_admitted_per_min": 200_000, "checkpoint": str(path),
               "disc_hidden_dim": config["disc_hidden_dim"], "diffusion_steps": config["diffusion_steps"],

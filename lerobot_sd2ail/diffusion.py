@@ -56,8 +56,8 @@ class NoisePredictor(nn.Module):
 
     t takes only T values, so the first layer's time half plus its bias is a (T, hidden) table computed once per
     call: W [x_t; temb(t)] + b = W_x x_t + (W_t temb(t) + b) = [W_x, table^T] [x_t; onehot(t)]. Same parameters and
-    result, less work per row; the one-hot form selects each row's table entry inside the matmul (3x faster on CPU
-    than gathering a (rows, hidden) bias).
+    result, less work per row; the one-hot form selects each row's table entry inside the matmul (that layer is 3x
+    faster on CPU than with a gathered (rows, hidden) bias).
     """
 
     def __init__(self, x_dim: int, steps: int, hidden_dim: int = 256, num_layers: int = 3, time_dim: int = 16):
@@ -142,6 +142,7 @@ class GaussianDiffusion(nn.Module):
             # posterior q(x_{t-1} | x_t, x_0) mean = c0 * x_0 + ct * x_t
             "posterior_c0": betas * alpha_bar_prev.sqrt() / (1.0 - alpha_bar),
             "posterior_ct": (1.0 - alpha_bar_prev) * alphas.sqrt() / (1.0 - alpha_bar),
+            "posterior_variance": betas * (1.0 - alpha_bar_prev) / (1.0 - alpha_bar),  # beta~_t, as the reference
         }
         for name in ("betas", "sqrt_alpha_bar", "sqrt_one_minus_alpha_bar"):  # indexed per row by q_sample
             self.register_buffer(name, schedule[name].float(), persistent=False)
@@ -174,7 +175,9 @@ class GaussianDiffusion(nn.Module):
         return torch.exp(-(eps_hat.float() - noise).pow(2)).view(self.steps, n, -1).mean(dim=(0, 2))
 
     def sample(self, n: int, action_low: float = -1.0, action_high: float = 1.0) -> Tensor:
-        """Ancestral reverse diffusion from N(0, I): x_{t-1} = mu(x_t, t) + sigma_t z, sigma_t^2 = beta_t.
+        """Ancestral reverse diffusion from N(0, I): x_{t-1} = mu(x_t, t) + sigma_t z with the posterior variance
+        sigma_t^2 = beta~_t = beta_t (1 - abar_{t-1}) / (1 - abar_t) (the reference's choice; Ho et al.'s other one,
+        beta_t, adds up to 5x more noise on the final steps at T = 10).
 
         The action dims of each x_0 prediction are clamped to the (normalised) action bounds.
         """
@@ -188,5 +191,5 @@ class GaussianDiffusion(nn.Module):
                 x0_hat[:, self.action_slice].clamp_(action_low, action_high)
                 x = torch.add(f["posterior_ct"][step] * x, x0_hat, alpha=f["posterior_c0"][step])
                 if step > 0:
-                    x.add_(torch.randn_like(x), alpha=math.sqrt(f["betas"][step]))
+                    x.add_(torch.randn_like(x), alpha=math.sqrt(f["posterior_variance"][step]))
         return x

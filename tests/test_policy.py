@@ -308,6 +308,32 @@ def test_noise_predictor_time_table_equals_the_concatenated_input():
     assert torch.allclose(model(x, 4), model.mid(torch.cat([x, model.time_mlp(torch.full((9,), 4))], -1)), atol=1e-6)
 
 
+def test_reverse_sampling_adds_the_posterior_variance():
+    """With eps_phi = 0 the sampler is linear-Gaussian: x_{t-1} = g_t x_t + sigma_t z, g_t = c_t + c_0 / sqrt(abar_t),
+    so x_0 - (prod g) x_T has variance sum_t sigma_t^2 prod_{s<t} g_s^2 with sigma_t^2 = beta~_t."""
+    diff = GaussianDiffusion(4, slice(3, 4), steps=10, hidden_dim=8)
+    torch.nn.init.zeros_(diff.eps_model.mid[-1].weight)
+    torch.nn.init.zeros_(diff.eps_model.mid[-1].bias)
+    betas = torch.linspace(1e-4, 2e-2, 10, dtype=torch.float64)
+    abar = torch.cumprod(1 - betas, 0)
+    abar_prev = torch.cat([torch.ones(1, dtype=torch.float64), abar[:-1]])
+    gain = (1 - abar_prev) * (1 - betas).sqrt() / (1 - abar) + betas * abar_prev.sqrt() / (1 - abar) / abar.sqrt()
+
+    def noise_variance(sigma2: torch.Tensor) -> float:
+        return float(sum(sigma2[t] * gain[:t].prod() ** 2 for t in range(1, 10)))
+
+    expected = noise_variance(betas * (1 - abar_prev) / (1 - abar))
+    n = 200_000
+    torch.manual_seed(0)
+    x_T = torch.randn(n, 4)  # the sampler's first draw
+    torch.manual_seed(0)
+    with torch.no_grad():
+        x_0 = diff.sample(n)
+    residual = (x_0 - gain.prod().float() * x_T)[:, :3]  # the state dims (the action dim is clamped)
+    assert torch.allclose(residual.var(dim=0), torch.full((3,), expected, dtype=torch.float32), rtol=0.02)
+    assert noise_variance(betas) > 1.2 * expected  # sigma_t^2 = beta_t would fail the check above
+
+
 def test_bf16_inference_matches_float32_within_estimator_noise():
     torch.manual_seed(0)
     diff = GaussianDiffusion(14, slice(11, 14), steps=10, hidden_dim=64)
