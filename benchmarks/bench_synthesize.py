@@ -116,9 +116,9 @@ def main() -> None:
     print(f"{'precision':>10} {'batch':>6} {'admitted/min':>13} {'candidates/min':>15} {'admitted':>9}")
     for r in rates:
         print(f"{r['precision']:>10} {r['batch_size']:>6} {r['admitted_per_min']:>13,.0f} "
-              f"{r['candidates_per_min']:>15,.0f} {r['admission_rate']:>9.1%}")
+              f"{r['candidates_per_min']:>15,.0f} {r['admission_rate']:>9.2%}")
     print(f"{two_threads['precision']:>10} {1024:>6} {two_threads['admitted_per_min']:>13,.0f} "
-          f"{two_threads['candidates_per_min']:>15,.0f} {two_threads['admission_rate']:>9.1%}  (2 torch threads)")
+          f"{two_threads['candidates_per_min']:>15,.0f} {two_threads['admission_rate']:>9.2%}  (2 torch threads)")
     samples = min(args.num_samples, max(100, int(max(r["admitted_per_min"] for r in rates))))
     e2e = end_to_end(path, samples)
     print(f"end to end: {e2e['command']}\n  {e2e['seconds']:.1f} s for {samples} samples = "

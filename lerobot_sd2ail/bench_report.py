@@ -148,7 +148,7 @@ def plot_group(out: Path, task: str, n: int, runs: list[dict], expert_return: fl
         if steps:
             _band(ax, steps, curves, label, marker="o", markersize=3)
     ax.axhline(expert_return, color="black", linestyle="--", label=f"expert ({expert_return:.1f})")
-    ax.set(title=title, xlabel="lerobot-train step (= env step)", ylabel="evaluation return")
+    ax.set(title=title, xlabel="lerobot-train step (= env step; BC: gradient step)", ylabel="evaluation return")
     ax.legend(fontsize=8)
     paths = [out / f"curves_{task}_traj{n}.png"]
     fig.tight_layout()
