@@ -107,8 +107,8 @@ def markdown_table(results: dict) -> str:
               "statistics, actions in [-1, 1]) of the pseudo-expert buffer and of the random warm-up transitions; "
               "corr: Pearson correlation of the surrogate and the env reward on the agent batch of an update. Each "
               "seed's mean over its last 5 logged values, then the mean over seeds."), "",
-             ("| task | trajectories | variant | seeds evaluated / done / planned | last step | paper protocol | × expert | final return "
-              "| × expert | FD pseudo–real | FD random–real | reward–env corr |"),
+             ("| task | trajectories | variant | seeds evaluated / done / planned | last step | paper protocol "
+              "| × expert | final return | × expert | FD pseudo–real | FD random–real | reward–env corr |"),
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["table"]:
         lines.append(
