@@ -15,6 +15,7 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 BUNDLED = [  # (task, expert checkpoint, demonstrations, the target return)
     ("Hopper-v5", "experts/hopper", "hopper_expert", 3000.0),
     ("Walker2d-v5", "experts/walker2d", "walker2d_expert", 4000.0),
+    ("HalfCheetah-v5", "experts/halfcheetah", "halfcheetah_expert", 4500.0),
 ]
 REPLAY_STEPS = 200
 
