@@ -74,9 +74,18 @@ class LeRobotMujocoWrapper(gym.Wrapper):
 
     def render(self) -> np.ndarray:
         if self.render_every > 0 and self._render_calls % self.render_every == 0:
+            self._follow_robot()
             self._frame = self.env.render()
         self._render_calls += 1
         return self._frame if self.render_every > 0 else self._blank
+
+
+    def _follow_robot(self) -> None:
+        """Centre the camera on the root body. Gymnasium's rgb_array camera is a FREE camera, on which the tasks'
+        `trackbodyid` has no effect, so a walking robot leaves the frame within a second."""
+        viewer = self.env.mujoco_renderer.viewer  # None until the first frame, which starts at the origin anyway
+        if viewer is not None:
+            viewer.cam.lookat[:2] = self.env.data.xpos[1][:2]
 
 
 def make_lerobot_env(

@@ -30,6 +30,27 @@ def test_make_env_gives_what_lerobot_eval_needs():
         envs.close()
 
 
+def test_rendered_frames_follow_the_robot():
+    envs = make_env(MujocoEnv(task="Hopper-v5", render_every=1), n_envs=1)["mujoco"][0]
+    inner = envs.envs[0].unwrapped
+    try:
+        envs.reset(seed=0)
+        envs.call("render")
+
+        def move_to(x: float) -> None:
+            qpos = inner.data.qpos.copy()
+            qpos[0] = x
+            inner.set_state(qpos, inner.data.qvel.copy())
+
+        move_to(10.0)  # 10 m down the track: a camera left at the origin no longer sees it
+        with_robot = envs.call("render")[0]
+        move_to(13.0)
+        robot_gone = inner.render()  # the same camera, without re-centring
+        assert (with_robot != robot_gone).any(axis=-1).mean() > 0.01
+    finally:
+        envs.close()
+
+
 def test_episode_length_overrides_the_time_limit():
     envs = make_env(MujocoEnv(task="Hopper-v5", episode_length=7, render_every=0), n_envs=1)["mujoco"][0]
     try:
