@@ -45,7 +45,7 @@ class SD2AILConfig(PreTrainedConfig):
     env_task: str | None = None  # Gymnasium id the policy collects from (default: --env.task, then the dataset's task)
     env_task_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)  # passed to gym.make
     expert_episodes: list[int] | None = None  # real expert trajectories (default: --dataset.episodes, then all)
-    ignore_terminations: bool = False  # True: the reference's old-gym behaviour (bootstrap through terminations)
+    ignore_terminations: bool = False  # True: the reference's no_terminal (bootstrap through falls); task presets set it
     action_low: list[float] | None = None  # env action bounds (filled from the env's action space)
     action_high: list[float] | None = None
     obs_std_floor: float = 1e-2  # lower bound on the expert std used to normalise observations

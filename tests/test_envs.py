@@ -98,3 +98,22 @@ def test_unknown_task_is_a_clear_error():
         MujocoEnv(task="Hopperr-v5")
     with pytest.raises(UnknownTaskError, match="--env.task is required"):
         MujocoEnv(task=None)
+
+
+@pytest.mark.parametrize("ignore_terminations", [False, True])
+def test_collector_termination_semantics(ignore_terminations: bool):
+    from lerobot_sd2ail.online import Collector
+    from lerobot_sd2ail.replay import AgentReplay
+
+    collector = Collector("Hopper-v5", {}, seed=0, ignore_terminations=ignore_terminations)
+    replay = AgentReplay(1000, 11, 3)
+    rng = np.random.default_rng(0)
+    for _ in range(1000):  # uniformly random actions: the hopper falls within tens of steps
+        collector.step(rng.uniform(-1.0, 1.0, 3), replay)
+    terminal = replay.storage["terminated"].numpy().astype(bool)
+    z, angle = replay.storage["next_obs"].numpy()[:, :2].T
+    unhealthy = (z <= 0.7) | (np.abs(angle) >= 0.2)  # Hopper-v5 is healthy only while z > 0.7 and |angle| < 0.2
+    if ignore_terminations:  # the reference's no_terminal: fallen states keep coming until the 1000-step limit
+        assert not terminal.any() and unhealthy.sum() > 500 and collector.episodes == 1
+    else:  # Gymnasium semantics: every fall is a terminal transition and starts a new episode
+        assert terminal.sum() == collector.episodes > 10 and unhealthy[terminal].all()
