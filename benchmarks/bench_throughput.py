@@ -2,7 +2,7 @@
 (reward from the env, no discriminator), each a real `lerobot-train` run on Hopper-v5, plus an in-process breakdown
 of where one step's time goes. Prints a table and writes a JSON.
 
-usage: python benchmarks/bench_throughput.py [--dataset-root data/hopper_scripted] [--out FILE]
+usage: python benchmarks/bench_throughput.py [--dataset-root data/hopper_expert] [--out FILE]
 Run it on a quiet machine: other processes on these 2 vCPUs slow every number here by up to 2x.
 """
 
@@ -112,7 +112,7 @@ def breakdown(extra: list[str], root: Path, warmup: int, updates: int) -> dict[s
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset-root", type=Path, default=Path("data/hopper_scripted"))
+    parser.add_argument("--dataset-root", type=Path, default=Path("data/hopper_expert"))
     parser.add_argument("--warmup", type=int, default=1000)
     parser.add_argument("--sac-updates", type=int, default=3000)
     parser.add_argument("--sd2ail-updates", type=int, default=1000)
@@ -140,7 +140,7 @@ def main() -> None:
         "warmup_steps": args.warmup,
         "variants": results,
         "sd2ail_over_plain_sac": ratio,
-        "command": "python benchmarks/bench_throughput.py",
+        "command": " ".join(["python", *sys.argv]),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
