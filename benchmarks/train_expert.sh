@@ -10,7 +10,8 @@ if [ -e "$out/checkpoints/last/pretrained_model/train_config.json" ]; then
 fi
 exec lerobot-train \
   --policy.type=sd2ail --policy.reward_source=env --policy.push_to_hub=false --policy.device=cpu \
-  --policy.sac_betas='[0.9,0.999]' --policy.warmup_steps=10000 --policy.log_freq=5000 \
+  --policy.sac_betas='[0.9,0.999]' --policy.actor_mean_reg=0 --policy.actor_log_std_reg=0 \
+  --policy.warmup_steps=10000 --policy.log_freq=5000 \
   --dataset.repo_id="local/$(basename "$root")" --dataset.root="$root" \
   --env.type=mujoco --env.task="$task" --env.render_every=0 \
   --steps="$steps" --batch_size=1 --num_workers=0 --seed=1 \

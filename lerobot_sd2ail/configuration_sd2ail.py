@@ -94,6 +94,8 @@ class SD2AILConfig(PreTrainedConfig):
     target_entropy_scale: float = 0.5  # target entropy = -scale * |A| (reference: -|A|/2)
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    actor_mean_reg: float = 1e-3  # + w E[mu(s)^2] on the pre-tanh mean (reference: rlkit SAC's policy_mean_reg_weight)
+    actor_log_std_reg: float = 1e-3  # + w E[log sigma(s)^2] (reference: policy_std_reg_weight)
     agent_batch_size: int = 256
     replay_capacity: int = 1_000_000
     warmup_steps: int = 5000  # uniformly random env steps before the first update

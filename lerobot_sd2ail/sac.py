@@ -34,9 +34,13 @@ class TanhGaussianActor(nn.Module):
 
     def sample(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Reparameterised a ~ pi(.|s) and log pi(a|s) with the tanh change of variables."""
+        return self.sample_with_distribution(obs)[:2]
+
+    def sample_with_distribution(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(a, log pi(a|s), pre-tanh mean, clamped log std) for one reparameterised sample."""
         mean, log_std = self.distribution(obs)
         u = mean + log_std.exp() * torch.randn_like(mean)
-        return torch.tanh(u), tanh_gaussian_log_prob(u, mean, log_std)
+        return torch.tanh(u), tanh_gaussian_log_prob(u, mean, log_std), mean, log_std
 
     def deterministic(self, obs: Tensor) -> Tensor:
         return torch.tanh(self.distribution(obs)[0])
@@ -102,6 +106,7 @@ class SAC(nn.Module):
         self.target_entropy = -config.target_entropy_scale * action_dim
         self.discount = config.discount
         self.polyak_tau = config.polyak_tau
+        self.mean_reg, self.log_std_reg = config.actor_mean_reg, config.actor_log_std_reg
 
     @property
     def alpha(self) -> Tensor:
@@ -116,10 +121,12 @@ class SAC(nn.Module):
         return (self.critic(obs, action) - y).pow(2).mean(dim=1).sum()
 
     def actor_and_temperature_loss(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """L_pi = E[alpha log pi(a|s) - min_i Q_i(s,a)] through frozen critics; L_alpha = -E[log alpha (log pi + H)]."""
-        action, log_pi = self.actor.sample(obs)
+        """L_pi = E[alpha log pi(a|s) - min_i Q_i(s,a)] through frozen critics, plus the reference's small penalties
+        w_mu E[mu^2] + w_sigma E[log sigma^2]; L_alpha = -E[log alpha (log pi + H)]."""
+        action, log_pi, mean, log_std = self.actor.sample_with_distribution(obs)
         q = self.critic(obs, action, detach_params=True).min(dim=0).values
-        actor_loss = (self.alpha * log_pi - q).mean()
+        actor_loss = (self.alpha * log_pi - q).mean() + self.mean_reg * mean.pow(2).mean()
+        actor_loss = actor_loss + self.log_std_reg * log_std.pow(2).mean()
         temperature_loss = -(self.log_alpha * (log_pi.detach() + self.target_entropy)).mean()
         return actor_loss, temperature_loss, log_pi.detach()
 

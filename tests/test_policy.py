@@ -193,9 +193,15 @@ def test_sac_losses_by_hand(hopper_demos):
     loss_pi, loss_alpha, _ = sac.actor_and_temperature_loss(obs)
     torch.manual_seed(2)
     with torch.no_grad():
-        a, logp = sac.actor.sample(obs)
+        mean, log_std = sac.actor.distribution(obs)
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        a = torch.tanh(u)
+        tanh = torch.distributions.transforms.TanhTransform()
+        logp = (torch.distributions.Normal(mean, log_std.exp()).log_prob(u) - tanh.log_abs_det_jacobian(u, a)).sum(-1)
         q = torch.minimum(*sac.critic(obs, a))
-        assert loss_pi.item() == pytest.approx((sac.alpha * logp - q).mean().item(), rel=1e-5)
+        penalties = 1e-3 * (mean**2).mean() + 1e-3 * (log_std**2).mean()  # rlkit SAC's policy mean/std regularisers
+        assert penalties.item() > 1e-6
+        assert loss_pi.item() == pytest.approx(((sac.alpha * logp - q).mean() + penalties).item(), rel=1e-5)
         target_h = -0.5 * 3
         expected_alpha = -(sac.log_alpha * (logp + target_h)).mean()
     assert loss_alpha.item() == pytest.approx(expected_alpha.item(), rel=1e-5)
