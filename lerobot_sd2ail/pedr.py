@@ -8,7 +8,7 @@ from torch import Tensor
 
 
 class SumTree:
-    """Complete binary trees of sums and minima over `capacity` leaves; batched O(B log N) update and search.
+    """Complete binary tree of sums over `capacity` leaves; batched O(B log N) update and search.
 
     Stored as float64 numpy arrays: a batch touches a few hundred nodes per level, where numpy's per-call cost is a
     fraction of torch's. Indices and values come in and go out as torch tensors.
@@ -19,15 +19,10 @@ class SumTree:
         while self.size < capacity:
             self.size, self.depth = 2 * self.size, self.depth + 1
         self.sums = np.zeros(2 * self.size)
-        self.mins = np.full(2 * self.size, np.inf)
 
     @property
     def total(self) -> float:
         return float(self.sums[1])
-
-    @property
-    def min(self) -> float:
-        return float(self.mins[1])
 
     def leaves(self, idx: Tensor) -> Tensor:
         return torch.from_numpy(self.sums[idx.cpu().numpy() + self.size])
@@ -37,12 +32,10 @@ class SumTree:
         nodes = idx.cpu().numpy().astype(np.int64) + self.size
         values = values.detach().double().cpu().numpy()
         self.sums[nodes] = values
-        self.mins[nodes] = values
         for _ in range(self.depth):  # parents recomputed from their children; repeated nodes get the same value
             nodes = nodes // 2
             left, right = 2 * nodes, 2 * nodes + 1
             self.sums[nodes] = self.sums[left] + self.sums[right]
-            self.mins[nodes] = np.minimum(self.mins[left], self.mins[right])
 
     def find(self, mass: Tensor) -> Tensor:
         """Leaf index i with prefix_sum(i) <= mass < prefix_sum(i + 1), for each entry of `mass`."""
@@ -59,7 +52,8 @@ class SumTree:
 class PrioritizedBuffer:
     """FIFO buffer of fixed-dim samples with PEDR sampling.
 
-    Priority p_i = min(|1 - D_i| + eps, 1); P(i) = p_i^zeta / sum_k p_k^zeta; w_i = (N P(i))^-eta / max_j w_j.
+    Priority p_i = min(|1 - D_i| + eps, 1); P(i) = p_i^zeta / sum_k p_k^zeta; w_i = (N P(i))^-eta / max_j w_j over
+    the sampled batch j (the reference's normalisation).
     New samples get the current max priority. `prioritized=False` gives uniform sampling and unit weights.
     `info_dim` float64 columns ride along with each sample unsampled (the pseudo buffer: confidence, generation step).
     """
@@ -112,11 +106,10 @@ class PrioritizedBuffer:
         return idx, self.data[idx], self.importance_weights(idx, eta)
 
     def importance_weights(self, idx: Tensor, eta: float) -> Tensor:
-        """w_i = (N P(i))^-eta normalised by the largest weight in the buffer, (N P_min)^-eta."""
-        n = self.count
-        w = (n * self.probabilities(idx)).pow(-eta)
-        w_max = (n * self.tree.min / self.tree.total) ** -eta
-        return (w / w_max).float()
+        """w_i = (N P(i))^-eta / max_j w_j, normalised by the largest weight among `idx` (the batch), as the
+        reference does (not by the buffer-wide (N P_min)^-eta, which made the mean weight ~0.6x as large)."""
+        w = (self.count * self.probabilities(idx)).pow(-eta)
+        return (w / w.max()).float()
 
     def update_priorities(self, idx: Tensor, confidence: Tensor) -> None:
         """p_i = min(|1 - D_i| + eps, 1), stored as p_i^zeta."""

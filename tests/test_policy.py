@@ -88,16 +88,13 @@ def test_reward_is_finite_at_the_extremes():
 def test_sum_tree_against_naive():
     gen = torch.Generator().manual_seed(0)
     tree, naive = SumTree(37), torch.zeros(37, dtype=torch.float64)
-    written = torch.zeros(37, dtype=torch.bool)
     for _ in range(20):
         idx = torch.randint(0, 37, (9,), generator=gen)
         val = torch.rand(9, generator=gen, dtype=torch.float64)
         tree.update(idx, val)
         for i, v in zip(idx.tolist(), val.tolist(), strict=True):  # last write wins, as in the tree
             naive[i] = v
-            written[i] = True
         assert tree.total == pytest.approx(float(naive.sum()))
-        assert tree.min == pytest.approx(float(naive[written].min()))
     mass = torch.rand(200, generator=gen, dtype=torch.float64) * float(naive.sum())
     expected = torch.searchsorted(naive.cumsum(0), mass, right=True)
     assert torch.equal(tree.find(mass), expected)
@@ -113,8 +110,10 @@ def test_pedr_probabilities_weights_and_priority_updates():
     P = p**zeta / (p**zeta).sum()  # P(i) = p^zeta / sum p^zeta
     assert torch.allclose(buf.probabilities(torch.arange(6)), P)
     eta = 0.55
-    w = (6 * P) ** -eta
-    assert torch.allclose(buf.importance_weights(torch.arange(6), eta).double(), w / w.max(), atol=1e-6)
+    w = (6 * P) ** -eta  # w_i = (N P(i))^-eta, normalised by the largest weight of the sampled batch
+    batch = torch.tensor([0, 1, 1, 4])  # without index 3, the buffer's largest weight
+    assert torch.allclose(buf.importance_weights(batch, eta).double(), w[batch] / w[batch].max(), atol=1e-6)
+    assert buf.importance_weights(batch, eta).max() == 1.0 and w[batch].max() < w.max()
 
 
 def test_pedr_sampling_frequencies_match_probabilities():
