@@ -268,6 +268,8 @@ class SD2AILPolicy(PreTrainedPolicy):
             raise ValueError("sd2ail training needs the expert dataset's metadata (make_policy(..., ds_meta=...))")
         episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
         arrays = load_expert_arrays(meta.repo_id, meta.root, episodes, cfg.env_task, cfg.env_task_kwargs)
+        if ctx is None or ctx.resume_dir is None:  # on resume the checkpoint's statistics stay
+            self._fit_obs_normalisation(arrays.observations)
         obs = self.normalize_obs(torch.from_numpy(arrays.observations).to(self.obs_mean))
         act = self.from_env_action(torch.from_numpy(arrays.actions).to(self.obs_mean))
         x = torch.cat([obs, act], dim=-1).cpu()
@@ -301,6 +303,14 @@ class SD2AILPolicy(PreTrainedPolicy):
             self._run.load_state_dict(*load_state(ctx.resume_dir / STATE_DIR))
             logging.info("sd2ail: resumed buffers and env state from %s", ctx.resume_dir / STATE_DIR)
         return self._run
+
+    @torch.no_grad()
+    def _fit_obs_normalisation(self, observations: np.ndarray) -> None:
+        """Observation mean/std of the selected expert frames only (as the reference), not of the whole dataset: a
+        1-trajectory run sees nothing of the other episodes. Fixed for the run and saved with the weights."""
+        obs = torch.from_numpy(observations).double()
+        self.obs_mean.copy_(obs.mean(dim=0))
+        self.obs_std.copy_(obs.std(dim=0, correction=0).clamp(min=self.config.obs_std_floor))
 
     def variant_name(self) -> str:
         """The paper row this configuration implements."""

@@ -280,6 +280,19 @@ def test_every_variant_builds_and_trains(hopper_demos, overrides, name):
     assert ("d_real" in metrics) == (name not in ("SAC (env reward)", "BC"))
 
 
+def test_observation_statistics_come_from_the_selected_episodes_only(hopper_demos):
+    from lerobot_sd2ail.datasets import load_expert_arrays
+
+    policy = make(hopper_demos, expert_episodes=[1])
+    dataset_wide = policy.obs_mean.clone()  # from the metadata's stats over all 4 episodes
+    policy.forward({})
+    obs = torch.from_numpy(load_expert_arrays(DEMO_REPO_ID, hopper_demos, [1], "Hopper-v5").observations).double()
+    assert torch.allclose(policy.obs_mean.double(), obs.mean(0), atol=1e-6)
+    std = obs.std(0, correction=0).clamp(min=policy.config.obs_std_floor)
+    assert torch.allclose(policy.obs_std.double(), std, atol=1e-6)
+    assert not torch.allclose(dataset_wide, policy.obs_mean, atol=1e-3)
+
+
 def test_dataset_env_mismatch_is_a_clear_error(hopper_demos):
     with pytest.raises(ValueError, match="observation.state dim 11 but Walker2d-v5 expects dim 17"):
         make(hopper_demos, env_task="Walker2d-v5")
