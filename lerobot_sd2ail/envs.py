@@ -79,7 +79,6 @@ class LeRobotMujocoWrapper(gym.Wrapper):
         self._render_calls += 1
         return self._frame if self.render_every > 0 else self._blank
 
-
     def _follow_robot(self) -> None:
         """Centre the camera on the root body. Gymnasium's rgb_array camera is a FREE camera, on which the tasks'
         `trackbodyid` has no effect, so a walking robot leaves the frame within a second."""

@@ -52,8 +52,8 @@ class SumTree:
 class PrioritizedBuffer:
     """FIFO buffer of fixed-dim samples with PEDR sampling.
 
-    Priority p_i = min(|1 - D_i| + eps, 1); P(i) = p_i^zeta / sum_k p_k^zeta; w_i = (N P(i))^-eta / max_j w_j over
-    the sampled batch j (the reference's normalisation).
+    Priority p_i = min(|1 - D_i| + eps, 1); P(i) = p_i^zeta / sum_k p_k^zeta; w_i = (N P(i))^-eta /
+    max_{j in batch} w_j (the reference's normalisation).
     New samples get the current max priority. `prioritized=False` gives uniform sampling and unit weights.
     `info_dim` float64 columns ride along with each sample unsampled (the pseudo buffer: confidence, generation step).
     """
