@@ -34,7 +34,8 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {  # name -> (table label, lerobot-
     "bc": ("BC", ["--policy.behavior_cloning=true"]),
 }
 DIFFUSION_VARIANTS = ("sd2ail", "diffail", "pseudo-only", "pedr-only")  # the T axis applies to these only
-ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr")
+ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr",  # the paper's analyses
+                 "d_real", "d_agent", "d_pseudo", "tau", "pseudo_admission_rate")  # discriminator diagnostics
 OWN_FLAGS = ("--config_path", "--resume", "--output_dir", "--steps", "--eval_freq", "--save_freq", "--seed",
              "--dataset.")  # lerobot-train options the bench sets itself
 RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE = "run.json", "train.log", "train", ".lock"

@@ -119,6 +119,16 @@ def markdown_table(results: dict) -> str:
             f"| {_cell(row.get('final'), row.get('final_std'))} | {_cell(row.get('final_fraction'), fmt='.3f')} "
             f"| {_cell(row['fd_pseudo_real'], fmt='.2f')} | {_cell(row['fd_random_real'], fmt='.2f')} "
             f"| {_cell(row['reward_env_corr'], fmt='.3f')} |")
+    lines += ["", "## Discriminator diagnostics", "",
+              ("Training-time D (one random diffusion step per sample) of the real-expert, agent and pseudo-expert "
+               "batches of an update, τ (mean all-T D of the real batch) and the share of generated candidates "
+               "admitted (D > τ); each seed's mean over its last 5 logged values, then the mean over seeds."), "",
+              "| task | trajectories | variant | D real | D agent | D pseudo | τ | admission rate |",
+              "|---|---|---|---|---|---|---|---|"]
+    for row in results["table"]:
+        cells = " | ".join(_cell(row[k], fmt=".3f") for k in ("d_real", "d_agent", "d_pseudo", "tau"))
+        lines.append(f"| {row['env']} | {row['trajectories']} | {row['variant']} | {cells} "
+                     f"| {_cell(row['pseudo_admission_rate'], fmt='.4f')} |")
     experts = [f"{t['env']} {t['expert_return']:.1f} ({t['episodes']} episodes)" for t in results["tasks"].values()]
     return "\n".join([*lines, "", f"Expert returns: {', '.join(experts)}.", ""])
 
@@ -177,7 +187,32 @@ def plot_group(out: Path, task: str, n: int, runs: list[dict], expert_return: fl
     fig.tight_layout()
     fig.savefig(paths[1], dpi=120)
     plt.close(fig)
-    return paths
+    return [*paths, plot_discriminator(out, title, task, n, by_label)]
+
+
+def plot_discriminator(out: Path, title: str, task: str, n: int, by_label: dict[str, list[dict]]) -> Path:
+    """discriminator_<task>_traj<n>.png: D on real / agent / pseudo batches and the admission rate over training."""
+    import matplotlib.pyplot as plt
+
+    fig, (ax_d, ax_rate) = plt.subplots(1, 2, figsize=(11, 4.5))
+    for index, (label, group) in enumerate(by_label.items()):
+        series = [r["analysis"] for r in group]
+        for key, style in (("d_real", "-"), ("d_agent", "--"), ("d_pseudo", ":")):
+            x, values = _aligned(series, "env_steps", key)
+            if x:
+                _band(ax_d, x, values, f"{label} {key[2:]}", color=f"C{index}", linestyle=style)
+        x, values = _aligned(series, "env_steps", "pseudo_admission_rate")
+        if x:
+            _band(ax_rate, x, values, label, color=f"C{index}")
+    ax_d.set(title=f"{title}: discriminator D", xlabel="env step", ylabel="training-time D", ylim=(0, 1))
+    ax_rate.set(title="pseudo-expert admission (D > τ)", xlabel="env step", ylabel="share of candidates")
+    for ax in (ax_d, ax_rate):
+        ax.legend(fontsize=7)
+    path = out / f"discriminator_{task}_traj{n}.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def write_report(bench: Bench) -> list[Path]:

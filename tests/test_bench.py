@@ -236,7 +236,7 @@ def test_table_and_plots_from_the_json(bench: dict):
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert cells[3:9] == ["1 / 1 / 1", "200", f"{paper:.1f} ± 0.0", f"{paper / expert:.3f}", f"{final:.1f} ± 0.0",
                               f"{final / expert:.3f}"]
-    for name in ("curves_hopper_traj1.png", "analysis_hopper_traj1.png"):
+    for name in ("curves_hopper_traj1.png", "analysis_hopper_traj1.png", "discriminator_hopper_traj1.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -257,6 +257,22 @@ def test_analysis_metrics_over_training(bench: dict):
     row = next(r for r in results["table"] if r["variant"] == "SD2AIL")
     fd_pseudo = [m["fd_pseudo_real"] for m in runs["sd2ail"]["analysis"]]
     assert row["fd_pseudo_real"] == pytest.approx(np.mean(fd_pseudo[-5:]))
+
+
+def test_discriminator_diagnostics_over_training(bench: dict):
+    results = json.loads((bench["out"] / "results.json").read_text())
+    runs = {r["variant"]: r for r in results["runs"]}
+    for variant, run in runs.items():
+        assert all(0 <= m["d_real"] <= 1 and 0 <= m["d_agent"] <= 1 for m in run["analysis"]), variant
+    assert all(0 <= m["d_pseudo"] <= 1 and 0 <= m["pseudo_admission_rate"] <= 1 for m in runs["sd2ail"]["analysis"])
+    assert not any("d_pseudo" in m or "pseudo_admission_rate" in m for m in runs["diffail"]["analysis"])
+    table = (bench["out"] / "table.md").read_text().split("## Discriminator diagnostics")[1]
+    for variant, label in zip(VARIANTS, ("SD2AIL", "DiffAIL"), strict=True):
+        d_real = np.mean([m["d_real"] for m in runs[variant]["analysis"]][-5:])
+        row = next(r for r in results["table"] if r["variant"] == label)
+        assert row["d_real"] == pytest.approx(d_real)
+        line = next(x for x in table.splitlines() if x.startswith(f"| Hopper-v5 | 1 | {label} |"))
+        assert line.split("|")[4].strip() == f"{d_real:.3f}"
 
 
 def test_changed_arguments_and_bad_inputs_are_one_line_errors(bench: dict, tmp_path: Path, capsys):
