@@ -137,7 +137,7 @@ def rollout(
                 while not done:
                     action = _checked_action(policy(obs), act_dim, task, episode, step)
                     next_obs, reward, terminated, truncated, _ = env.step(action)
-                    for key, value in zip(frames, (obs, action, reward, terminated, truncated)):
+                    for key, value in zip(frames, (obs, action, reward, terminated, truncated), strict=True):
                         frames[key].append(value)
                     obs, step, done = next_obs, step + 1, terminated or truncated
                     episode_return += reward

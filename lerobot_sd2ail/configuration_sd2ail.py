@@ -45,7 +45,7 @@ class SD2AILConfig(PreTrainedConfig):
     env_task: str | None = None  # Gymnasium id the policy collects from (default: --env.task, then the dataset's task)
     env_task_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)  # passed to gym.make
     expert_episodes: list[int] | None = None  # real expert trajectories (default: --dataset.episodes, then all)
-    ignore_terminations: bool = False  # True: the reference's no_terminal (bootstrap through falls); task presets set it
+    ignore_terminations: bool = False  # True: the reference's no_terminal (bootstrap through falls); task presets
     action_low: list[float] | None = None  # env action bounds (filled from the env's action space)
     action_high: list[float] | None = None
     obs_std_floor: float = 1e-2  # lower bound on the expert std used to normalise observations
@@ -122,7 +122,8 @@ class SD2AILConfig(PreTrainedConfig):
         if self.reward_source not in REWARD_SOURCES:
             raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got '{self.reward_source}'")
         if self.discriminator_type not in DISCRIMINATOR_TYPES:
-            raise ValueError(f"discriminator_type must be one of {DISCRIMINATOR_TYPES}, got '{self.discriminator_type}'")
+            kind = self.discriminator_type
+            raise ValueError(f"discriminator_type must be one of {DISCRIMINATOR_TYPES}, got '{kind}'")
         if self.disc_inference_precision not in INFERENCE_PRECISIONS:
             raise ValueError(
                 f"disc_inference_precision must be one of {INFERENCE_PRECISIONS}, got '{self.disc_inference_precision}'"
@@ -182,7 +183,8 @@ class SD2AILConfig(PreTrainedConfig):
             found = f"image-only features {images}" if images else f"features {sorted(self.input_features)}"
             raise ValueError(f"sd2ail needs a state observation '{OBS_STATE}' in the dataset; it has {found}")
         if ACTION not in self.output_features:
-            raise ValueError(f"sd2ail needs an '{ACTION}' feature in the dataset; it has {sorted(self.output_features)}")
+            found = sorted(self.output_features)
+            raise ValueError(f"sd2ail needs an '{ACTION}' feature in the dataset; it has {found}")
         if len(self.input_features[OBS_STATE].shape) != 1 or len(self.output_features[ACTION].shape) != 1:
             raise ValueError(
                 f"sd2ail needs 1-D '{OBS_STATE}' and '{ACTION}', got shapes "

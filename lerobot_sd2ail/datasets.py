@@ -52,7 +52,7 @@ class Trajectories:
     @property
     def bounds(self) -> list[tuple[int, int]]:
         ends = np.cumsum(self.lengths)
-        return [(int(end - n), int(end)) for n, end in zip(self.lengths, ends)]
+        return [(int(end - n), int(end)) for n, end in zip(self.lengths, ends, strict=True)]
 
     @property
     def returns(self) -> list[float]:
@@ -315,7 +315,7 @@ def validate_expert_dataset(
         raise DatasetValidationError(f"episode {empty[0]} of {root} is empty (0 frames)")
     observations, actions = _column(table, OBS_STATE).astype(np.float32), _column(table, ACTION).astype(np.float32)
     _check_arrays(observations, actions, lengths, task, (obs_dim, act_dim), None)
-    bounds = [(int(s), int(s + n)) for s, n in zip(starts, lengths)]
+    bounds = [(int(s), int(s + n)) for s, n in zip(starts, lengths, strict=True)]
     return ExpertArrays(observations, actions, episode_index, bounds, task)
 
 

@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 
 class _MishFunction(torch.autograd.Function):
-    """mish(x) = x tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1): 5 memory passes instead of torch's slow CPU kernel."""
+    """mish(x) = x tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1): 5 memory passes, not torch's slow CPU kernel."""
 
     @staticmethod
     def forward(ctx, x: Tensor) -> Tensor:

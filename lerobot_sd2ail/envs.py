@@ -122,7 +122,7 @@ class MujocoEnv(EnvConfig):
     task: str | None = "Hopper-v5"
     fps: int = 0  # 0: the task's own control frequency (metadata render_fps)
     episode_length: int | None = None  # None: the task's own TimeLimit
-    task_kwargs: TaskKwargs = field(default_factory=dict)  # passed to gym.make, e.g. Ant's include_cfrc_ext_in_observation
+    task_kwargs: TaskKwargs = field(default_factory=dict)  # to gym.make, e.g. Ant's include_cfrc_ext_in_observation
     render_every: int = 50  # draw a real frame every N render calls (0: black frames, no OpenGL)
     render_width: int = 64
     render_height: int = 64

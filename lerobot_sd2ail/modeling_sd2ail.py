@@ -139,7 +139,8 @@ class SD2AILPolicy(PreTrainedPolicy):
             {"params": [self.sac.log_alpha], "lr": cfg.temperature_lr, "betas": cfg.sac_betas},
         ]
         if self.discriminator is not None:
-            groups.insert(0, {"params": list(self.discriminator.parameters()), "lr": cfg.disc_lr, "betas": cfg.disc_betas})
+            disc = {"params": list(self.discriminator.parameters()), "lr": cfg.disc_lr, "betas": cfg.disc_betas}
+            groups.insert(0, disc)
         return groups
 
     # ---------------------------------------------------------------- training
@@ -321,9 +322,9 @@ class SD2AILPolicy(PreTrainedPolicy):
             return "SAC (env reward)"
         if cfg.discriminator_type == "mlp":
             return "GAIL (MLP discriminator)"
-        return {(True, True): "SD2AIL", (False, False): "DiffAIL", (True, False): "pseudo-only", (False, True): "PEDR-only"}[
-            (cfg.use_pseudo_experts, cfg.use_pedr)
-        ]
+        names = {(True, True): "SD2AIL", (False, False): "DiffAIL", (True, False): "pseudo-only",
+                 (False, True): "PEDR-only"}
+        return names[(cfg.use_pseudo_experts, cfg.use_pedr)]
 
     def _log(
         self, run: OnlineRun, metrics: dict[str, float], rewards: tuple[Tensor, Tensor] | None = None

@@ -127,7 +127,8 @@ class PrioritizedBuffer:
         }
         if self.info.shape[1]:
             tensors[f"{prefix}.info"] = self.info[: self.count].clone()
-        scalars = {f"{prefix}.count": self.count, f"{prefix}.pos": self.pos, f"{prefix}.max_priority": self.max_priority}
+        scalars = {f"{prefix}.count": self.count, f"{prefix}.pos": self.pos}
+        scalars[f"{prefix}.max_priority"] = self.max_priority
         return tensors, scalars
 
     def load_state_dict(self, prefix: str, tensors: dict[str, Tensor], scalars: dict) -> None:

@@ -47,7 +47,9 @@ def make_sd2ail_pre_post_processors(
         DeviceProcessorStep(device="cpu"),
     ]
     return (
-        PolicyProcessorPipeline[dict[str, Any], dict[str, Any]](steps=input_steps, name=POLICY_PREPROCESSOR_DEFAULT_NAME),
+        PolicyProcessorPipeline[dict[str, Any], dict[str, Any]](
+            steps=input_steps, name=POLICY_PREPROCESSOR_DEFAULT_NAME
+        ),
         PolicyProcessorPipeline[PolicyAction, PolicyAction](
             steps=output_steps,
             name=POLICY_POSTPROCESSOR_DEFAULT_NAME,

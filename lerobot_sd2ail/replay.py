@@ -52,6 +52,7 @@ class AgentReplay:
         for k, v in self.storage.items():
             saved = tensors[f"agent.{k}"]
             if saved.shape[1:] != v.shape[1:]:
-                raise ValueError(f"saved replay field '{k}' has shape {tuple(saved.shape[1:])}, expected {tuple(v.shape[1:])}")
+                got, want = tuple(saved.shape[1:]), tuple(v.shape[1:])
+                raise ValueError(f"saved replay field '{k}' has shape {got}, expected {want}")
             v[:count] = saved
         self.count, self.pos = count, int(scalars["agent.pos"])

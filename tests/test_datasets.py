@@ -60,10 +60,10 @@ def replay(policy, episodes: int, seed: int, max_steps: int) -> dict[str, np.nda
     out = {"obs": [], "action": [], "reward": [], "done": [], "truncated": [], "lengths": []}
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
-        for step in range(1, max_steps + 1):
+        for step in range(1, max_steps + 1):  # noqa: B007 (the last step is the episode's length)
             action = np.asarray(policy(obs), dtype=np.float32).reshape(-1)
             next_obs, reward, terminated, truncated, _ = env.step(action)
-            for key, value in zip(out, (obs, action, reward, terminated, truncated)):
+            for key, value in zip(out, (obs, action, reward, terminated, truncated), strict=False):  # not lengths
                 out[key].append(value)
             obs = next_obs
             if terminated or truncated:
@@ -311,7 +311,7 @@ def test_convert_minari(tmp_path: Path, capsys):
 
 def tiny_sac_checkpoint(path: Path) -> Path:
     """A real (untrained) LeRobot SAC checkpoint for Hopper: config, weights and processors."""
-    identity = {name: NormalizationMode.IDENTITY for name in ("VISUAL", "STATE", "ENV", "ACTION")}
+    identity = dict.fromkeys(("VISUAL", "STATE", "ENV", "ACTION"), NormalizationMode.IDENTITY)
     config = SACConfig(
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (11,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (3,))},

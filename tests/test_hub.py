@@ -352,7 +352,7 @@ LIVE_REPO = os.environ.get("SD2AIL_LIVE_HUB_REPO")  # opt-in: a dataset repo id 
 @pytest.mark.skipif(not (LIVE_REPO and os.environ.get("HF_TOKEN")),
                     reason="live Hub test: needs network, HF_TOKEN and SD2AIL_LIVE_HUB_REPO=<you>/<new dataset id>")
 def test_live_hub_dataset_round_trip(tmp_path):
-    """The same push and LeRobotDataset download against the real Hub (Xet-enabled repos: the path offline tests miss)."""
+    """The same push and LeRobotDataset download against the real Hub (Xet-enabled repos: what offline tests miss)."""
     rng = np.random.default_rng(2)
     data = PseudoExperts(rng.normal(size=(50, 11)).astype(np.float32), rng.uniform(-1, 1, (50, 3)).astype(np.float32),
                          rng.uniform(0.5, 1, 50).astype(np.float32), np.zeros(50, np.int64))

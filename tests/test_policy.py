@@ -20,9 +20,9 @@ from lerobot_sd2ail.pseudo_experts import synthesize
 
 def make(hopper_demos, **overrides) -> SD2AILPolicy:
     meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
-    settings = dict(device="cpu", warmup_steps=20, agent_batch_size=32, expert_batch_size=8,
-                    num_generated_per_update=32, replay_capacity=1000, disc_hidden_dim=32,
-                    actor_hidden_dims=[32, 32], critic_hidden_dims=[32, 32])
+    settings = {"device": "cpu", "warmup_steps": 20, "agent_batch_size": 32, "expert_batch_size": 8,
+                "num_generated_per_update": 32, "replay_capacity": 1000, "disc_hidden_dim": 32,
+                "actor_hidden_dims": [32, 32], "critic_hidden_dims": [32, 32]}
     config = SD2AILConfig(**{**settings, **overrides})
     return make_policy(config, ds_meta=meta)
 
@@ -247,7 +247,8 @@ def test_forward_metrics_and_save_load(hopper_demos, tmp_path):
     policy.save_pretrained(tmp_path / "model")
     loaded = SD2AILPolicy.from_pretrained(tmp_path / "model")
     obs = torch.randn(4, 11)
-    assert torch.equal(policy.select_action({"observation.state": obs}), loaded.select_action({"observation.state": obs}))
+    batch = {"observation.state": obs}
+    assert torch.equal(policy.select_action(batch), loaded.select_action(batch))
     env_action = torch.rand(4, 3) * 2 - 1
     torch.manual_seed(3)
     d1 = policy.confidence(obs, env_action)

@@ -1,4 +1,4 @@
-"""Real lerobot-train / lerobot-eval runs of sd2ail in subprocesses (no plugin flag): train, eval, exact resume, errors."""
+"""Real lerobot-train / lerobot-eval runs of sd2ail in subprocesses (no plugin flag): train, eval, resume, errors."""
 
 import json
 import os
