@@ -125,8 +125,8 @@ class SAC(nn.Module):
         w_mu E[mu^2] + w_sigma E[log sigma^2]; L_alpha = -E[log alpha (log pi + H)]."""
         action, log_pi, mean, log_std = self.actor.sample_with_distribution(obs)
         q = self.critic(obs, action, detach_params=True).min(dim=0).values
-        actor_loss = (self.alpha * log_pi - q).mean() + self.mean_reg * mean.pow(2).mean()
-        actor_loss = actor_loss + self.log_std_reg * log_std.pow(2).mean()
+        penalty = self.mean_reg * mean.pow(2).mean() + self.log_std_reg * log_std.pow(2).mean()
+        actor_loss = (self.alpha * log_pi - q).mean() + penalty
         temperature_loss = -(self.log_alpha * (log_pi.detach() + self.target_entropy)).mean()
         return actor_loss, temperature_loss, log_pi.detach()
 
