@@ -91,8 +91,8 @@ def make_lerobot_env(
     task: str,
     task_kwargs: TaskKwargs | None = None,
     render_every: int = 50,
-    render_width: int = 64,
-    render_height: int = 64,
+    render_width: int = 128,
+    render_height: int = 128,
 ) -> gym.Env:
     """Gymnasium entry point of `lerobot_sd2ail/<task>` (TimeLimit is added by gym.make from the spec)."""
     render = {"render_mode": "rgb_array", "width": render_width, "height": render_height} if render_every else {}
@@ -124,8 +124,8 @@ class MujocoEnv(EnvConfig):
     episode_length: int | None = None  # None: the task's own TimeLimit
     task_kwargs: TaskKwargs = field(default_factory=dict)  # to gym.make, e.g. Ant's include_cfrc_ext_in_observation
     render_every: int = 50  # draw a real frame every N render calls (0: black frames, no OpenGL)
-    render_width: int = 64
-    render_height: int = 64
+    render_width: int = 128  # a frame costs the same ~140 ms headless at 64 or 128 pixels
+    render_height: int = 128
 
     def __post_init__(self) -> None:
         if self.task is None:

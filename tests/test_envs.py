@@ -25,7 +25,7 @@ def test_make_env_gives_what_lerobot_eval_needs():
         assert "is_success" in info and not info["is_success"][0]
         assert envs.call("_max_episode_steps")[0] == 1000
         frame = envs.call("render")[0]
-        assert frame.dtype == np.uint8 and frame.shape == (64, 64, 3) and frame.any()
+        assert frame.dtype == np.uint8 and frame.shape == (128, 128, 3) and frame.any()
     finally:
         envs.close()
 
@@ -60,7 +60,7 @@ def test_episode_length_overrides_the_time_limit():
             _, _, terminated, truncated, _ = envs.step(np.zeros((1, 3), dtype=np.float32))
         assert truncated[0] and not terminated[0]
         frame = envs.call("render")[0]
-        assert frame.shape == (64, 64, 3) and not frame.any()  # render_every=0: black frames, no OpenGL
+        assert frame.shape == (128, 128, 3) and not frame.any()  # render_every=0: black frames, no OpenGL
     finally:
         envs.close()
 
