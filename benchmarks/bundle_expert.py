@@ -1,0 +1,107 @@
+"""Bundle a plain-SAC expert into ``data/``: evaluate candidate checkpoints, keep the best, record its demonstrations.
+
+Each candidate (a ``benchmarks/train_expert.sh`` checkpoint step) gets a 10-episode ``lerobot-eval`` (seed 1000); the
+one with the highest mean return is copied to ``data/experts/<name>`` (``train_config.json`` left out), described in
+``expert.json`` and replayed for 16 deterministic episodes with ``lerobot-sd2ail record`` into ``data/<name>_expert``.
+
+usage: python benchmarks/bundle_expert.py --task Ant-v5 --name ant --train-dir ~/.cache/sd2ail/experts/ant \
+           --steps 950000 1000000 --selection "why these candidates"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import tempfile
+from pathlib import Path
+
+DATA = Path(__file__).resolve().parent.parent / "data"
+EVAL_EPISODES, EVAL_SEED, DEMO_EPISODES = 10, 1000, 16
+
+
+def evaluate(policy_dir: Path, task: str) -> list[float]:
+    """Per-episode returns of a 10-episode ``lerobot-eval`` of ``policy_dir``."""
+    with tempfile.TemporaryDirectory() as out:
+        subprocess.run(
+            ["lerobot-eval", f"--policy.path={policy_dir}", "--env.type=mujoco", f"--env.task={task}",
+             f"--eval.n_episodes={EVAL_EPISODES}", f"--eval.batch_size={EVAL_EPISODES}", "--policy.device=cpu",
+             f"--seed={EVAL_SEED}", f"--output_dir={out}/eval"],
+            check=True,
+        )
+        info = json.loads((Path(out) / "eval" / "eval_info.json").read_text())
+    return [float(r) for t in info["per_task"] for r in t["metrics"]["sum_rewards"]]
+
+
+def summary(returns: list[float]) -> dict[str, float]:
+    return {"mean": statistics.fmean(returns), "std": statistics.pstdev(returns)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, help="Gymnasium id, e.g. Ant-v5")
+    p.add_argument("--name", required=True, help="short name: data/experts/<name>, data/<name>_expert")
+    p.add_argument("--train-dir", type=Path, required=True, help="benchmarks/train_expert.sh output directory")
+    p.add_argument("--steps", type=int, nargs="+", required=True, help="candidate checkpoint steps")
+    p.add_argument("--selection", required=True, help="why these candidates (stored in expert.json)")
+    p.add_argument("--training-note", default="stopped and resumed by SIGTERM", help="stored in expert.json")
+    args = p.parse_args()
+    for out in (DATA / "experts" / args.name, DATA / f"{args.name}_expert"):
+        if out.exists():
+            p.error(f"{out} already exists; remove it (git rm -r) to re-bundle {args.name}")
+
+    candidates = {}
+    for step in args.steps:
+        ckpt = args.train_dir / "checkpoints" / f"{step:07d}" / "pretrained_model"
+        candidates[step] = (ckpt, evaluate(ckpt, args.task))
+        print(f"{args.task} step {step}: {summary(candidates[step][1])}", flush=True)
+    best = max(candidates, key=lambda s: statistics.fmean(candidates[s][1]))
+    ckpt, returns = candidates[best]
+    train_cfg = json.loads((ckpt / "train_config.json").read_text())
+
+    expert_dir = DATA / "experts" / args.name
+    expert_dir.mkdir(parents=True)
+    for f in ckpt.iterdir():
+        if f.name != "train_config.json":
+            shutil.copy2(f, expert_dir / f.name)
+    config = json.loads((expert_dir / "config.json").read_text())
+    config["pretrained_path"] = None
+    (expert_dir / "config.json").write_text(json.dumps(config, indent=4) + "\n")
+
+    rel_expert, dataset = f"data/experts/{args.name}", f"data/{args.name}_expert"
+    record = [
+        "lerobot-sd2ail", "record", "--policy", rel_expert, "--task", args.task, "--episodes", str(DEMO_EPISODES),
+        "--seed", "0", "--deterministic", "--repo-id", f"local/{args.name}_expert", "--root", dataset,
+    ]
+    meta = {
+        "task": args.task,
+        "algorithm": "SAC with this package's policy, --policy.reward_source=env (plain SAC, no discriminator)",
+        "command": f"benchmarks/train_expert.sh {args.task} <random-policy dataset of {args.task}> <out>  "
+        f"(seed {train_cfg['seed']}, {train_cfg['steps']:,}-step schedule, {args.training_note})",
+        "checkpoint_step": best,
+        "selection": args.selection,
+        "eval": {
+            "command": f"lerobot-eval --policy.path={rel_expert} --env.type=mujoco --env.task={args.task} "
+            f"--eval.n_episodes={EVAL_EPISODES} --eval.batch_size={EVAL_EPISODES} --seed={EVAL_SEED}",
+            "episodes": EVAL_EPISODES,
+            "returns": returns,
+            **summary(returns),
+        },
+        "rejected": [
+            {"checkpoint_step": s, **{f"eval_{k}": v for k, v in summary(r).items()}}
+            for s, (_, r) in candidates.items()
+            if s != best
+        ],
+        "demonstrations": {"dataset": dataset, "command": " ".join(record)},
+    }
+    (expert_dir / "expert.json").write_text(json.dumps(meta, indent=2) + "\n")
+    subprocess.run(record, check=True, cwd=DATA.parent)
+    demo = json.loads((DATA.parent / dataset / "meta" / "sd2ail.json").read_text())["episode_returns"]
+    print(f"kept step {best}: eval {summary(returns)}; demonstrations {summary(demo)} "
+          f"(min {min(demo):.1f}, max {max(demo):.1f})")
+
+
+if __name__ == "__main__":
+    main()
