@@ -1,5 +1,6 @@
 """Real lerobot-train / lerobot-eval runs of sd2ail in subprocesses (no plugin flag): train, eval, resume, errors."""
 
+import importlib.util
 import json
 import os
 import signal
@@ -8,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from conftest import DEMO_REPO_ID
@@ -18,6 +21,7 @@ from lerobot_sd2ail.datasets import read_sd2ail_metadata
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 
 BIN = Path(sys.executable).parent
+PROBE = Path(__file__).parent.parent / "benchmarks" / "probe_discriminator.py"
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
 TINY = [
     "--policy.type=sd2ail", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.warmup_steps=50",
@@ -99,6 +103,44 @@ def test_record_from_the_checkpoint(trained: Path, tmp_path: Path):
     sampled = columns["sampled"]
     assert not torch.allclose(sampled["action"][0], det["action"][0])  # same reset seed, same first observation
     torch.testing.assert_close(sampled["observation.state"][0], det["observation.state"][0], rtol=0, atol=0)
+
+
+def test_probe_discriminator_on_the_checkpoint(trained: Path, hopper_demos: Path, tmp_path: Path):
+    """benchmarks/probe_discriminator.py reads the checkpoint and its replay; 'healthy' is the env's own is_healthy."""
+    model = trained / "checkpoints" / "last" / "pretrained_model"
+    out = subprocess.run(
+        [sys.executable, str(PROBE),
+         "--checkpoint", str(model), "--dataset", str(hopper_demos), "--out", str(tmp_path / "probe.json")],
+        env=ENV, capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-4000:]
+    probe = json.loads((tmp_path / "probe.json").read_text())
+    assert probe["expert"]["frames"] == 60 and len(probe["expert"]["d_segments"]) == 1
+    rollout, replay = probe["rollout"], probe["replay"]
+    assert 1 <= rollout["length"] <= 1000 and len(rollout["d_segments"]) == -(-rollout["length"] // 100)
+    assert replay["transitions"] == 200 and all(0 < d < 1 for d in replay["d"] + rollout["d_segments"])
+    obs = load_file(str(trained / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"))["agent.obs"]
+    shares = [float(np.mean(h)) for h in np.array_split(hopper_is_healthy(obs.double().numpy()), 10)]
+    assert replay["healthy"] == pytest.approx(shares)  # every row is used (20 a tenth)
+
+    spec = importlib.util.spec_from_file_location("probe", PROBE)
+    probe_module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe_module)
+    perturbed = np.repeat(obs[:1].double().numpy(), 4, axis=0)
+    perturbed[1, 0], perturbed[2, 1], perturbed[3, 7] = 0.5, 0.3, 150.0  # z too low, torso tilted, state out of range
+    healthy = probe_module.healthy("Hopper-v5", perturbed)
+    assert healthy.tolist() == hopper_is_healthy(perturbed) == [True, False, False, False]
+
+
+def hopper_is_healthy(observations: np.ndarray) -> list[bool]:
+    """Gymnasium's Hopper-v5 is_healthy of each observation, by setting the simulator to it (x position 0)."""
+    env = gym.make("Hopper-v5").unwrapped
+    env.reset(seed=0)
+    flags = []
+    for o in observations:
+        env.set_state(np.concatenate([[0.0], o[:5]]), o[5:])
+        flags.append(bool(env.is_healthy))
+    return flags
 
 
 def test_resume_is_exact(hopper_demos, tmp_path: Path):

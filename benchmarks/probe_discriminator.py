@@ -1,0 +1,142 @@
+"""Where a trained discriminator puts its confidence: all-T D(s, a) along the expert episode and the policy's rollout.
+
+Prints and writes (``--out``) per-segment means of D for three sets of (s, a): the imitated expert episode, the expert
+states paired with the policy's own deterministic actions, and one deterministic rollout of the policy in the env
+(Gymnasium semantics), with that rollout's env return, length and mean forward velocity per segment. With the run's
+replay buffer beside the checkpoint (``../sd2ail_state``) it adds, per tenth of the buffer in collection order, the mean
+D, env reward and share of healthy states (the env's own z/angle/state ranges on the observation: Hopper, Walker2d,
+Ant).
+
+usage: python benchmarks/probe_discriminator.py --checkpoint RUN/checkpoints/150000/pretrained_model \
+           --dataset data/hopper_expert --episode 0 --out probe.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from lerobot_sd2ail.datasets import load_expert_arrays
+from lerobot_sd2ail.envs import make_task_env
+from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+
+
+def segments(values: np.ndarray, size: int) -> list[float]:
+    """Means of consecutive `size`-frame segments (the last may be shorter)."""
+    return [float(values[i : i + size].mean()) for i in range(0, len(values), size)]
+
+
+def rollout(policy: SD2AILPolicy, task: str, seed: int) -> dict[str, np.ndarray]:
+    """One deterministic episode: raw observations, env actions, env rewards, forward velocities."""
+    env = make_task_env(task, policy.config.env_task_kwargs)
+    obs, _ = env.reset(seed=seed)
+    out: dict[str, list] = {"obs": [], "action": [], "reward": [], "x_velocity": []}
+    done = False
+    while not done:
+        action = policy.select_action({"observation.state": torch.as_tensor(obs, dtype=torch.float32)[None]})[0]
+        out["obs"].append(obs)
+        out["action"].append(action.numpy())
+        obs, reward, terminated, truncated, info = env.step(action.numpy())
+        out["reward"].append(reward)
+        out["x_velocity"].append(info.get("x_velocity", np.nan))
+        done = terminated or truncated
+    return {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
+
+
+def healthy(task: str, obs: np.ndarray) -> np.ndarray | None:
+    """The env's is_healthy on stored observations (obs[0] = torso z, obs[1] = torso angle), or None if it has none."""
+    env = make_task_env(task).unwrapped
+    z_range = getattr(env, "_healthy_z_range", None)
+    if z_range is None or not getattr(env, "_exclude_current_positions_from_observation", False):
+        return None
+    ok = (obs[:, 0] > z_range[0]) & (obs[:, 0] < z_range[1])
+    if (angle := getattr(env, "_healthy_angle_range", None)) is not None:
+        ok &= (obs[:, 1] > angle[0]) & (obs[:, 1] < angle[1])
+    if (state := getattr(env, "_healthy_state_range", None)) is not None:
+        ok &= ((obs[:, 1:] > state[0]) & (obs[:, 1:] < state[1])).all(axis=1)
+    return ok
+
+
+def replay_by_tenth(policy: SD2AILPolicy, buffers: Path, per_tenth: int = 2000) -> dict[str, list[float] | None]:
+    """D, env reward and healthy share of the agent replay buffer, per tenth in collection order (sampled)."""
+    t = load_file(buffers)
+    obs, action, reward = t["agent.obs"], t["agent.action"], t["agent.env_reward"]
+    ok = healthy(policy.config.env_task, obs.numpy())
+    rng = np.random.default_rng(0)
+    out: dict[str, list] = {"d": [], "env_reward": [], "healthy": []}
+    for rows in np.array_split(np.arange(len(obs)), 10):
+        rows = np.sort(rng.choice(rows, min(per_tenth, len(rows)), replace=False))
+        d = policy.discriminator.confidence(torch.cat([policy.normalize_obs(obs[rows]), action[rows]], -1))
+        out["d"].append(float(d.mean()))
+        out["env_reward"].append(float(reward[rows].mean()))
+        out["healthy"].append(float(ok[rows].mean()) if ok is not None else None)
+    return {"transitions": len(obs), **out}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory with a discriminator")
+    p.add_argument("--dataset", type=Path, required=True, help="the expert LeRobotDataset the run imitated")
+    p.add_argument("--episode", type=int, default=0, help="the imitated episode")
+    p.add_argument("--seed", type=int, default=1000, help="seed of the rollout's env reset")
+    p.add_argument("--segment", type=int, default=100, help="frames per reported segment")
+    p.add_argument("--out", type=Path, required=True, help="JSON to write")
+    args = p.parse_args()
+
+    torch.set_num_threads(1)
+    policy = SD2AILPolicy.from_pretrained(args.checkpoint).eval()
+    task = policy.config.env_task
+    expert = load_expert_arrays(args.dataset.name, args.dataset, [args.episode], task)
+    s = torch.as_tensor(expert.observations)
+    with torch.no_grad():
+        d_expert = policy.confidence(s, torch.as_tensor(expert.actions)).numpy()
+        d_policy_actions = policy.confidence(s, policy.select_action({"observation.state": s})).numpy()
+        run = rollout(policy, task, args.seed)
+        d_rollout = policy.confidence(torch.as_tensor(run["obs"]), torch.as_tensor(run["action"])).numpy()
+    result = {
+        "checkpoint": str(args.checkpoint),
+        "dataset": str(args.dataset),
+        "episode": args.episode,
+        "segment_frames": args.segment,
+        "expert": {
+            "frames": len(d_expert),
+            "d_mean": float(d_expert.mean()),
+            "d_segments": segments(d_expert, args.segment),
+        },
+        "expert_states_policy_actions": {
+            "d_mean": float(d_policy_actions.mean()),
+            "d_segments": segments(d_policy_actions, args.segment),
+        },
+        "rollout": {
+            "seed": args.seed,
+            "length": len(d_rollout),
+            "env_return": float(run["reward"].sum()),
+            "d_mean": float(d_rollout.mean()),
+            "d_segments": segments(d_rollout, args.segment),
+            "x_velocity_segments": segments(run["x_velocity"], args.segment),
+        },
+    }
+    buffers = args.checkpoint.parent / "sd2ail_state" / "buffers.safetensors"
+    if buffers.exists():
+        with torch.no_grad():
+            result["replay"] = replay_by_tenth(policy, buffers)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    for name in ("expert", "expert_states_policy_actions", "rollout"):
+        print(f"{name}: D mean {result[name]['d_mean']:.4f}; per {args.segment} frames:",
+              " ".join(f"{d:.3f}" for d in result[name]["d_segments"]))
+    r = result["rollout"]
+    print(f"rollout: length {r['length']}, env return {r['env_return']:.1f}; x velocity per segment:",
+          " ".join(f"{v:.2f}" for v in r["x_velocity_segments"]))
+    if replay := result.get("replay"):
+        for key in ("d", "env_reward", "healthy"):
+            values = " ".join("–" if v is None else f"{v:.3f}" for v in replay[key])
+            print(f"replay ({replay['transitions']} transitions) {key} per tenth: {values}")
+
+
+if __name__ == "__main__":
+    main()
