@@ -60,7 +60,7 @@ class SD2AILPolicy(PreTrainedPolicy):
         low = torch.tensor(config.action_low or [-1.0] * action_dim, dtype=torch.float32)
         high = torch.tensor(config.action_high or [1.0] * action_dim, dtype=torch.float32)
         mean, std = torch.zeros(obs_dim), torch.ones(obs_dim)
-        if dataset_stats is not None and OBS_STATE in dataset_stats:
+        if config.normalize_observations and dataset_stats is not None and OBS_STATE in dataset_stats:
             mean = torch.as_tensor(np.asarray(dataset_stats[OBS_STATE]["mean"]), dtype=torch.float32).reshape(obs_dim)
             std = torch.as_tensor(np.asarray(dataset_stats[OBS_STATE]["std"]), dtype=torch.float32).reshape(obs_dim)
         self.register_buffer("obs_mean", mean)
@@ -269,7 +269,7 @@ class SD2AILPolicy(PreTrainedPolicy):
             raise ValueError("sd2ail training needs the expert dataset's metadata (make_policy(..., ds_meta=...))")
         episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
         arrays = load_expert_arrays(meta.repo_id, meta.root, episodes, cfg.env_task, cfg.env_task_kwargs)
-        if ctx is None or ctx.resume_dir is None:  # on resume the checkpoint's statistics stay
+        if cfg.normalize_observations and (ctx is None or ctx.resume_dir is None):  # resume: the checkpoint's stay
             self._fit_obs_normalisation(arrays.observations)
         obs = self.normalize_obs(torch.from_numpy(arrays.observations).to(self.obs_mean))
         act = self.from_env_action(torch.from_numpy(arrays.actions).to(self.obs_mean))

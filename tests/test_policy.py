@@ -294,6 +294,14 @@ def test_observation_statistics_come_from_the_selected_episodes_only(hopper_demo
     assert not torch.allclose(dataset_wide, policy.obs_mean, atol=1e-3)
 
 
+def test_raw_observations_when_normalisation_is_off(hopper_demos):
+    policy = make(hopper_demos, normalize_observations=False)
+    policy.forward({})
+    assert torch.equal(policy.obs_mean, torch.zeros(11)) and torch.equal(policy.obs_std, torch.ones(11))
+    obs = torch.randn(5, 11) * 3
+    assert torch.equal(policy.normalize_obs(obs), obs)
+
+
 def test_dataset_env_mismatch_is_a_clear_error(hopper_demos):
     with pytest.raises(ValueError, match="observation.state dim 11 but Walker2d-v5 expects dim 17"):
         make(hopper_demos, env_task="Walker2d-v5")
