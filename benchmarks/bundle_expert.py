@@ -36,7 +36,16 @@ def evaluate(policy_dir: Path, task: str) -> list[float]:
 
 
 def summary(returns: list[float]) -> dict[str, float]:
+    """Mean and (population) std of episode returns."""
     return {"mean": statistics.fmean(returns), "std": statistics.pstdev(returns)}
+
+
+def checkpoint_dir(train_dir: Path, step: int) -> Path:
+    """The pretrained_model folder of checkpoint `step` (lerobot pads step folder names to the run's digit count)."""
+    found = [d for d in (train_dir / "checkpoints").iterdir() if d.name.isdigit() and int(d.name) == step]
+    if not found:
+        raise SystemExit(f"no checkpoint for step {step} in {train_dir / 'checkpoints'}")
+    return found[0] / "pretrained_model"
 
 
 def main() -> None:
@@ -46,15 +55,15 @@ def main() -> None:
     p.add_argument("--train-dir", type=Path, required=True, help="benchmarks/train_expert.sh output directory")
     p.add_argument("--steps", type=int, nargs="+", required=True, help="candidate checkpoint steps")
     p.add_argument("--selection", required=True, help="why these candidates (stored in expert.json)")
-    p.add_argument("--training-note", default="stopped and resumed by SIGTERM", help="stored in expert.json")
+    p.add_argument("--training-note", default="", help="how training went, e.g. 'stopped and resumed by SIGTERM'")
     args = p.parse_args()
     for out in (DATA / "experts" / args.name, DATA / f"{args.name}_expert"):
         if out.exists():
             p.error(f"{out} already exists; remove it (git rm -r) to re-bundle {args.name}")
 
-    candidates = {}
+    candidates: dict[int, tuple[Path, list[float]]] = {}
     for step in args.steps:
-        ckpt = args.train_dir / "checkpoints" / f"{step:07d}" / "pretrained_model"
+        ckpt = checkpoint_dir(args.train_dir, step)
         candidates[step] = (ckpt, evaluate(ckpt, args.task))
         print(f"{args.task} step {step}: {summary(candidates[step][1])}", flush=True)
     best = max(candidates, key=lambda s: statistics.fmean(candidates[s][1]))
@@ -71,6 +80,7 @@ def main() -> None:
     (expert_dir / "config.json").write_text(json.dumps(config, indent=4) + "\n")
 
     rel_expert, dataset = f"data/experts/{args.name}", f"data/{args.name}_expert"
+    note = f", {args.training_note}" if args.training_note else ""
     record = [
         "lerobot-sd2ail", "record", "--policy", rel_expert, "--task", args.task, "--episodes", str(DEMO_EPISODES),
         "--seed", "0", "--deterministic", "--repo-id", f"local/{args.name}_expert", "--root", dataset,
@@ -79,12 +89,13 @@ def main() -> None:
         "task": args.task,
         "algorithm": "SAC with this package's policy, --policy.reward_source=env (plain SAC, no discriminator)",
         "command": f"benchmarks/train_expert.sh {args.task} <random-policy dataset of {args.task}> <out>  "
-        f"(seed {train_cfg['seed']}, {train_cfg['steps']:,}-step schedule, {args.training_note})",
+        f"(seed {train_cfg['seed']}, {train_cfg['steps']:,}-step schedule{note})",
         "checkpoint_step": best,
         "selection": args.selection,
         "eval": {
             "command": f"lerobot-eval --policy.path={rel_expert} --env.type=mujoco --env.task={args.task} "
-            f"--eval.n_episodes={EVAL_EPISODES} --eval.batch_size={EVAL_EPISODES} --seed={EVAL_SEED}",
+            f"--eval.n_episodes={EVAL_EPISODES} --eval.batch_size={EVAL_EPISODES} --policy.device=cpu "
+            f"--seed={EVAL_SEED}",
             "episodes": EVAL_EPISODES,
             "returns": returns,
             **summary(returns),

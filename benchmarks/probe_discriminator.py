@@ -3,7 +3,8 @@
 Prints and writes (``--out``) per-segment means of D for three sets of (s, a): the imitated expert episode, the expert
 states paired with the policy's own deterministic actions, and one deterministic rollout of the policy in the env
 (Gymnasium semantics), with that rollout's env return, length and mean forward velocity per segment. With the run's
-replay buffer beside the checkpoint (``../sd2ail_state``) it adds, per tenth of the buffer in collection order, the mean
+replay buffer beside the checkpoint (``../sd2ail_state``) it adds, per tenth of the buffer in storage order (collection
+order until the ring buffer wraps at its capacity, 1M by default), the mean
 D, env reward and share of healthy states (the env's own z/angle/state ranges on the observation: Hopper, Walker2d,
 Ant).
 
@@ -24,6 +25,7 @@ from safetensors.torch import load_file
 from lerobot_sd2ail.datasets import load_expert_arrays
 from lerobot_sd2ail.envs import make_task_env
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+from lerobot_sd2ail.online import STATE_DIR, STATE_TENSORS
 
 
 def segments(values: np.ndarray, size: int) -> list[float]:
@@ -31,9 +33,9 @@ def segments(values: np.ndarray, size: int) -> list[float]:
     return [float(values[i : i + size].mean()) for i in range(0, len(values), size)]
 
 
-def rollout(policy: SD2AILPolicy, task: str, seed: int) -> dict[str, np.ndarray]:
+def rollout(policy: SD2AILPolicy, seed: int) -> dict[str, np.ndarray]:
     """One deterministic episode: raw observations, env actions, env rewards, forward velocities."""
-    env = make_task_env(task, policy.config.env_task_kwargs)
+    env = make_task_env(policy.config.env_task, policy.config.env_task_kwargs)
     obs, _ = env.reset(seed=seed)
     out: dict[str, list] = {"obs": [], "action": [], "reward": [], "x_velocity": []}
     done = False
@@ -45,12 +47,15 @@ def rollout(policy: SD2AILPolicy, task: str, seed: int) -> dict[str, np.ndarray]
         out["reward"].append(reward)
         out["x_velocity"].append(info.get("x_velocity", np.nan))
         done = terminated or truncated
+    env.close()
     return {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
 
 
-def healthy(task: str, obs: np.ndarray) -> np.ndarray | None:
+def healthy(task: str, task_kwargs: dict, obs: np.ndarray) -> np.ndarray | None:
     """The env's is_healthy on stored observations (obs[0] = torso z, obs[1] = torso angle), or None if it has none."""
-    env = make_task_env(task).unwrapped
+    wrapped = make_task_env(task, task_kwargs)
+    env = wrapped.unwrapped
+    wrapped.close()
     z_range = getattr(env, "_healthy_z_range", None)
     if z_range is None or not getattr(env, "_exclude_current_positions_from_observation", False):
         return None
@@ -66,7 +71,7 @@ def replay_by_tenth(policy: SD2AILPolicy, buffers: Path, per_tenth: int = 2000) 
     """D, env reward and healthy share of the agent replay buffer, per tenth in collection order (sampled)."""
     t = load_file(buffers)
     obs, action, reward = t["agent.obs"], t["agent.action"], t["agent.env_reward"]
-    ok = healthy(policy.config.env_task, obs.numpy())
+    ok = healthy(policy.config.env_task, policy.config.env_task_kwargs, obs.numpy())
     rng = np.random.default_rng(0)
     out: dict[str, list] = {"d": [], "env_reward": [], "healthy": []}
     for rows in np.array_split(np.arange(len(obs)), 10):
@@ -83,12 +88,13 @@ def main() -> None:
     p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory with a discriminator")
     p.add_argument("--dataset", type=Path, required=True, help="the expert LeRobotDataset the run imitated")
     p.add_argument("--episode", type=int, default=0, help="the imitated episode")
-    p.add_argument("--seed", type=int, default=1000, help="seed of the rollout's env reset")
+    p.add_argument("--seed", type=int, default=1000, help="seed of the rollout's env reset and of the D noise")
     p.add_argument("--segment", type=int, default=100, help="frames per reported segment")
     p.add_argument("--out", type=Path, required=True, help="JSON to write")
     args = p.parse_args()
 
     torch.set_num_threads(1)
+    torch.manual_seed(args.seed)  # the all-T D draws fresh noise
     policy = SD2AILPolicy.from_pretrained(args.checkpoint).eval()
     task = policy.config.env_task
     expert = load_expert_arrays(args.dataset.name, args.dataset, [args.episode], task)
@@ -96,7 +102,7 @@ def main() -> None:
     with torch.no_grad():
         d_expert = policy.confidence(s, torch.as_tensor(expert.actions)).numpy()
         d_policy_actions = policy.confidence(s, policy.select_action({"observation.state": s})).numpy()
-        run = rollout(policy, task, args.seed)
+        run = rollout(policy, args.seed)
         d_rollout = policy.confidence(torch.as_tensor(run["obs"]), torch.as_tensor(run["action"])).numpy()
     result = {
         "checkpoint": str(args.checkpoint),
@@ -121,7 +127,7 @@ def main() -> None:
             "x_velocity_segments": segments(run["x_velocity"], args.segment),
         },
     }
-    buffers = args.checkpoint.parent / "sd2ail_state" / "buffers.safetensors"
+    buffers = args.checkpoint.parent / STATE_DIR / STATE_TENSORS
     if buffers.exists():
         with torch.no_grad():
             result["replay"] = replay_by_tenth(policy, buffers)

@@ -49,7 +49,7 @@ class SD2AILConfig(PreTrainedConfig):
     action_low: list[float] | None = None  # env action bounds (filled from the env's action space)
     action_high: list[float] | None = None
     obs_std_floor: float = 1e-2  # lower bound on the expert std used to normalise observations
-    normalize_observations: bool = True  # False: raw observations (mean 0, std 1); the plain-SAC expert script
+    normalize_observations: bool = True  # False: identity normaliser (obs_mean 0, obs_std 1); expert script uses it
 
     # --- diffusion model over x = (s, a) (paper Sec. 3; reference MLP noise predictor) ---
     diffusion_steps: int = 10  # T

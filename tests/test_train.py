@@ -121,14 +121,14 @@ def test_probe_discriminator_on_the_checkpoint(trained: Path, hopper_demos: Path
     assert replay["transitions"] == 200 and all(0 < d < 1 for d in replay["d"] + rollout["d_segments"])
     obs = load_file(str(trained / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"))["agent.obs"]
     shares = [float(np.mean(h)) for h in np.array_split(hopper_is_healthy(obs.double().numpy()), 10)]
-    assert replay["healthy"] == pytest.approx(shares)  # every row is used (20 a tenth)
+    assert replay["healthy"] == pytest.approx(shares)  # wiring: every row is used (20 a tenth); all healthy here
 
     spec = importlib.util.spec_from_file_location("probe", PROBE)
     probe_module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(probe_module)
     perturbed = np.repeat(obs[:1].double().numpy(), 4, axis=0)
     perturbed[1, 0], perturbed[2, 1], perturbed[3, 7] = 0.5, 0.3, 150.0  # z too low, torso tilted, state out of range
-    healthy = probe_module.healthy("Hopper-v5", perturbed)
+    healthy = probe_module.healthy("Hopper-v5", {}, perturbed)
     assert healthy.tolist() == hopper_is_healthy(perturbed) == [True, False, False, False]
 
 
