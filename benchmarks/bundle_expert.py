@@ -18,6 +18,8 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from lerobot_sd2ail.datasets import read_sd2ail_metadata
+
 DATA = Path(__file__).resolve().parent.parent / "data"
 EVAL_EPISODES, EVAL_SEED, DEMO_EPISODES = 10, 1000, 16
 
@@ -109,7 +111,7 @@ def main() -> None:
     }
     (expert_dir / "expert.json").write_text(json.dumps(meta, indent=2) + "\n")
     subprocess.run(record, check=True, cwd=DATA.parent)
-    demo = json.loads((DATA.parent / dataset / "meta" / "sd2ail.json").read_text())["episode_returns"]
+    demo = read_sd2ail_metadata(DATA.parent / dataset)["episode_returns"]
     print(f"kept step {best}: eval {summary(returns)}; demonstrations {summary(demo)} "
           f"(min {min(demo):.1f}, max {max(demo):.1f})")
 
