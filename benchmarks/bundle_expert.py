@@ -6,6 +6,7 @@ one with the highest mean return is copied to ``data/experts/<name>`` (``train_c
 
 usage: python benchmarks/bundle_expert.py --task Ant-v5 --name ant --train-dir ~/.cache/sd2ail/experts/ant \
            --steps 950000 1000000 --selection "why these candidates"
+(``--data``, ``--eval-episodes`` and ``--demo-episodes`` exist for the test; the defaults are the bundling protocol.)
 """
 
 from __future__ import annotations
@@ -24,15 +25,17 @@ DATA = Path(__file__).resolve().parent.parent / "data"
 EVAL_EPISODES, EVAL_SEED, DEMO_EPISODES = 10, 1000, 16
 
 
-def evaluate(policy_dir: Path, task: str) -> list[float]:
-    """Per-episode returns of a 10-episode ``lerobot-eval`` of ``policy_dir``."""
+def eval_args(policy: str, task: str, episodes: int) -> list[str]:
+    """The ``lerobot-eval`` arguments of the bundling protocol."""
+    return [f"--policy.path={policy}", "--env.type=mujoco", f"--env.task={task}", f"--eval.n_episodes={episodes}",
+            f"--eval.batch_size={episodes}", "--policy.device=cpu", f"--seed={EVAL_SEED}"]
+
+
+def evaluate(policy_dir: Path, task: str, episodes: int) -> list[float]:
+    """Per-episode returns of an ``episodes``-episode ``lerobot-eval`` of ``policy_dir``."""
     with tempfile.TemporaryDirectory() as out:
-        subprocess.run(
-            ["lerobot-eval", f"--policy.path={policy_dir}", "--env.type=mujoco", f"--env.task={task}",
-             f"--eval.n_episodes={EVAL_EPISODES}", f"--eval.batch_size={EVAL_EPISODES}", "--policy.device=cpu",
-             f"--seed={EVAL_SEED}", f"--output_dir={out}/eval"],
-            check=True,
-        )
+        subprocess.run(["lerobot-eval", *eval_args(str(policy_dir), task, episodes), f"--output_dir={out}/eval"],
+                       check=True)
         info = json.loads((Path(out) / "eval" / "eval_info.json").read_text())
     return [float(r) for t in info["per_task"] for r in t["metrics"]["sum_rewards"]]
 
@@ -58,21 +61,25 @@ def main() -> None:
     p.add_argument("--steps", type=int, nargs="+", required=True, help="candidate checkpoint steps")
     p.add_argument("--selection", required=True, help="why these candidates (stored in expert.json)")
     p.add_argument("--training-note", default="", help="how training went, e.g. 'stopped and resumed by SIGTERM'")
+    p.add_argument("--data", type=Path, default=DATA, help="output folder (default: the repository's data/)")
+    p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES)
+    p.add_argument("--demo-episodes", type=int, default=DEMO_EPISODES)
     args = p.parse_args()
-    for out in (DATA / "experts" / args.name, DATA / f"{args.name}_expert"):
+    data = args.data.resolve()
+    for out in (data / "experts" / args.name, data / f"{args.name}_expert"):
         if out.exists():
             p.error(f"{out} already exists; remove it (git rm -r) to re-bundle {args.name}")
 
     candidates: dict[int, tuple[Path, list[float]]] = {}
     for step in args.steps:
         ckpt = checkpoint_dir(args.train_dir, step)
-        candidates[step] = (ckpt, evaluate(ckpt, args.task))
+        candidates[step] = (ckpt, evaluate(ckpt, args.task, args.eval_episodes))
         print(f"{args.task} step {step}: {summary(candidates[step][1])}", flush=True)
     best = max(candidates, key=lambda s: statistics.fmean(candidates[s][1]))
     ckpt, returns = candidates[best]
     train_cfg = json.loads((ckpt / "train_config.json").read_text())
 
-    expert_dir = DATA / "experts" / args.name
+    expert_dir = data / "experts" / args.name
     expert_dir.mkdir(parents=True)
     for f in ckpt.iterdir():
         if f.name != "train_config.json":
@@ -81,10 +88,10 @@ def main() -> None:
     config["pretrained_path"] = None
     (expert_dir / "config.json").write_text(json.dumps(config, indent=4) + "\n")
 
-    rel_expert, dataset = f"data/experts/{args.name}", f"data/{args.name}_expert"
+    rel_expert, dataset = f"{data.name}/experts/{args.name}", f"{data.name}/{args.name}_expert"
     note = f", {args.training_note}" if args.training_note else ""
     record = [
-        "lerobot-sd2ail", "record", "--policy", rel_expert, "--task", args.task, "--episodes", str(DEMO_EPISODES),
+        "lerobot-sd2ail", "record", "--policy", rel_expert, "--task", args.task, "--episodes", str(args.demo_episodes),
         "--seed", "0", "--deterministic", "--repo-id", f"local/{args.name}_expert", "--root", dataset,
     ]
     meta = {
@@ -95,10 +102,8 @@ def main() -> None:
         "checkpoint_step": best,
         "selection": args.selection,
         "eval": {
-            "command": f"lerobot-eval --policy.path={rel_expert} --env.type=mujoco --env.task={args.task} "
-            f"--eval.n_episodes={EVAL_EPISODES} --eval.batch_size={EVAL_EPISODES} --policy.device=cpu "
-            f"--seed={EVAL_SEED}",
-            "episodes": EVAL_EPISODES,
+            "command": " ".join(["lerobot-eval", *eval_args(rel_expert, args.task, args.eval_episodes)]),
+            "episodes": args.eval_episodes,
             "returns": returns,
             **summary(returns),
         },
@@ -110,8 +115,8 @@ def main() -> None:
         "demonstrations": {"dataset": dataset, "command": " ".join(record)},
     }
     (expert_dir / "expert.json").write_text(json.dumps(meta, indent=2) + "\n")
-    subprocess.run(record, check=True, cwd=DATA.parent)
-    demo = read_sd2ail_metadata(DATA.parent / dataset)["episode_returns"]
+    subprocess.run(record, check=True, cwd=data.parent)
+    demo = read_sd2ail_metadata(data.parent / dataset)["episode_returns"]
     print(f"kept step {best}: eval {summary(returns)}; demonstrations {summary(demo)} "
           f"(min {min(demo):.1f}, max {max(demo):.1f})")
 

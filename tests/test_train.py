@@ -22,6 +22,7 @@ from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 
 BIN = Path(sys.executable).parent
 PROBE = Path(__file__).parent.parent / "benchmarks" / "probe_discriminator.py"
+BUNDLE = Path(__file__).parent.parent / "benchmarks" / "bundle_expert.py"
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
 TINY = [
     "--policy.type=sd2ail", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.warmup_steps=50",
@@ -130,6 +131,44 @@ def test_probe_discriminator_on_the_checkpoint(trained: Path, hopper_demos: Path
     perturbed[1, 0], perturbed[2, 1], perturbed[3, 7] = 0.5, 0.3, 150.0  # z too low, torso tilted, state out of range
     healthy = probe_module.healthy("Hopper-v5", {}, perturbed)
     assert healthy.tolist() == hopper_is_healthy(perturbed) == [True, False, False, False]
+
+
+def test_bundle_expert_keeps_the_best_candidate_and_records_its_demos(trained: Path, tmp_path: Path):
+    """bundle_expert.py keeps the best candidate by eval mean, copied byte for byte; its stored eval reproduces."""
+    env = {**ENV, "PATH": f"{BIN}{os.pathsep}{ENV['PATH']}"}
+    data = tmp_path / "data"
+    bundle = [sys.executable, str(BUNDLE), "--task", "Hopper-v5", "--name", "tiny", "--train-dir", str(trained),
+              "--steps", "100", "200", "--selection", "test", "--data", str(data), "--eval-episodes", "2",
+              "--demo-episodes", "2"]
+    out = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
+    meta = json.loads((data / "experts" / "tiny" / "expert.json").read_text())
+    (rejected,) = meta["rejected"]
+    assert {meta["checkpoint_step"], rejected["checkpoint_step"]} == {100, 200}
+    assert meta["eval"]["mean"] >= rejected["eval_mean"] and len(meta["eval"]["returns"]) == 2
+    (source,) = [d / "pretrained_model" for d in (trained / "checkpoints").iterdir()
+                 if d.name.isdigit() and int(d.name) == meta["checkpoint_step"]]
+    expert = data / "experts" / "tiny"
+    assert {f.name for f in expert.iterdir()} == {f.name for f in source.iterdir()} - {"train_config.json"} | {
+        "expert.json"}
+    assert (expert / "model.safetensors").read_bytes() == (source / "model.safetensors").read_bytes()
+    assert json.loads((expert / "config.json").read_text())["pretrained_path"] is None
+    SD2AILPolicy.from_pretrained(expert)
+
+    rerun = subprocess.run([*meta["eval"]["command"].split(), f"--output_dir={tmp_path / 'eval'}"],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-4000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["per_task"][0]["metrics"]["sum_rewards"] == pytest.approx(meta["eval"]["returns"])
+
+    demos = data / "tiny_expert"
+    assert LeRobotDataset("local/tiny_expert", root=demos).num_episodes == 2
+    recorded = read_sd2ail_metadata(demos)
+    assert len(recorded["episode_returns"]) == 2 and recorded["source"]["deterministic"] is True
+
+    again = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode != 0 and "already exists" in again.stderr
+    assert (expert / "expert.json").read_text() == json.dumps(meta, indent=2) + "\n"  # nothing overwritten
 
 
 def hopper_is_healthy(observations: np.ndarray) -> list[bool]:
