@@ -41,6 +41,10 @@ class SD2AILConfig(PreTrainedConfig):
     use_pedr: bool = True  # prioritized expert demonstration replay; False: uniform sampling, unit weights
     behavior_cloning: bool = False  # BC row: the actor maximises log pi(a_E|s_E) on the experts; no env, no D, no Q
 
+    # training keeps its replay, expert and pseudo-expert buffers as CPU tensors, so it runs on the CPU only (not
+    # lerobot's auto-selected GPU); a non-CPU device is refused before training starts
+    device: str | None = "cpu"
+
     # --- task and data (resolved from lerobot-train's --env / --dataset when left unset) ---
     env_task: str | None = None  # Gymnasium id the policy collects from (default: --env.task, then the dataset's task)
     env_task_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)  # passed to gym.make

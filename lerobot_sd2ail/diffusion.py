@@ -21,6 +21,9 @@ class _MishFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor) -> Tensor:
         x, u = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph (gradient penalty): u again from x, so second derivatives are exact
+            t = torch.tanh(nn.functional.softplus(x))
+            return grad * (t + x * torch.sigmoid(x) * (1.0 - t * t))
         t = torch.reciprocal(u).mul_(-2.0).add_(1.0)  # tanh(softplus(x))
         return grad * (1.0 - t * t).mul_(torch.sigmoid(x)).mul_(x).add_(t)
 

@@ -55,6 +55,11 @@ class SD2AILPolicy(PreTrainedPolicy):
         self._context: TrainContext | None = find_train_context()
         self._dataset_meta = dataset_meta
         if dataset_meta is not None:
+            if torch.device(config.device or "cpu").type != "cpu":
+                raise ValueError(
+                    f"sd2ail trains on the CPU only (its replay, expert and pseudo-expert buffers are CPU tensors); "
+                    f"got --policy.device={config.device}: use --policy.device=cpu"
+                )
             resolve_task(config, self._context, dataset_meta)
         obs_dim, action_dim = config.obs_dim, config.action_dim
         low = torch.tensor(config.action_low or [-1.0] * action_dim, dtype=torch.float32)

@@ -49,6 +49,20 @@ def test_mish_matches_torch():
         assert torch.allclose(Mish()(x), ref, atol=1e-5)
 
 
+def test_mish_second_derivative_matches_torch():
+    """The gradient penalty differentiates through Mish's backward (create_graph): second derivatives must be exact."""
+    x = torch.cat([torch.randn(1000) * 5, torch.tensor([-1000.0, -80.0, 80.0, 1000.0])]).requires_grad_()
+    second = []
+    for mish in (Mish(), torch.nn.functional.mish):
+        (g,) = torch.autograd.grad(mish(x).sum(), x, create_graph=True)
+        second.append(torch.autograd.grad(g.sum(), x)[0])
+    ref_finite = torch.isfinite(second[1])  # torch's own is NaN at x = 1000
+    assert torch.isfinite(second[0]).all() and ref_finite.sum() >= 1003
+    assert torch.allclose(second[0][ref_finite], second[1][ref_finite], atol=1e-5)
+    x64 = torch.randn(20, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradgradcheck(Mish(), (x64,))
+
+
 def test_confidences_against_direct_computation():
     torch.manual_seed(0)
     diff = GaussianDiffusion(5, slice(3, 5), steps=4, hidden_dim=16)
@@ -307,6 +321,15 @@ def test_dataset_env_mismatch_is_a_clear_error(hopper_demos):
         make(hopper_demos, env_task="Walker2d-v5")
     with pytest.raises(ValueError, match="unknown task 'Hoppr-v5'"):
         make(hopper_demos, env_task="Hoppr-v5")
+
+
+def test_training_refuses_a_non_cpu_device(hopper_demos):
+    assert SD2AILConfig().device == "cpu"  # not lerobot's auto-selected GPU: the buffers are CPU tensors
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    config = SD2AILConfig()
+    config.device = "cuda:0"  # set after __post_init__, which would fall back to the CPU on this machine
+    with pytest.raises(ValueError, match="sd2ail trains on the CPU only .* got --policy.device=cuda:0"):
+        make_policy(config, ds_meta=meta)
 
 
 def test_image_only_dataset_is_a_clear_error():
