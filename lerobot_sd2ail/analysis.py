@@ -77,7 +77,9 @@ def _curves(curves: ArrayLike) -> np.ndarray:
 
 
 def paper_protocol(curves: ArrayLike) -> tuple[float, float]:
-    """(max over evaluations of the seed mean of 4-point-smoothed curves, seed std there) for (seeds, evals)."""
+    """(max over evaluations of the seed mean of 4-point-smoothed curves, seed std there) for (seeds, evals).
+
+    Stds here are over seeds with ddof 0, as the reference's np.std."""
     smoothed = np.stack([smooth(c) for c in _curves(curves)])
     mean = smoothed.mean(axis=0)
     best = int(np.argmax(mean))

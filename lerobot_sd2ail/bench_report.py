@@ -37,6 +37,13 @@ def _aligned(series: Sequence[list[dict]], x: str, y: str) -> tuple[list[int], n
     return common, np.array([[next(p[y] for p in s if p[x] == c) for c in common] for s in series])
 
 
+def _reported(runs: list[dict]) -> list[dict]:
+    """The seeds a row reports: the finished ones, or all of them (an interim view) while none has finished.
+
+    A run still in progress would otherwise cut every finished seed's curve at its last evaluation."""
+    return [r for r in runs if r["status"] == "done"] or runs
+
+
 def run_results(bench: Bench, run: Run) -> dict:
     """One run's record: its identity, status, every evaluation and analysis metric, and missing evaluations."""
     folder = bench.run_dir(run)
@@ -56,16 +63,18 @@ def run_results(bench: Bench, run: Run) -> dict:
 
 
 def summarise(runs: list[dict], expert_return: float) -> dict:
-    """Both protocols (and as fractions of the expert return) and the final analysis metrics of one group of seeds."""
-    steps, curves = _aligned([r["evals"] for r in runs], "step", "return")
-    row = {"seeds": len(runs), "done": sum(r["status"] == "done" for r in runs), "evaluated_seeds": len(curves),
+    """Both protocols (and as fractions of the expert return) and the final analysis metrics of one group of seeds,
+    over its reported seeds (`_reported`)."""
+    reported = _reported(runs)
+    steps, curves = _aligned([r["evals"] for r in reported], "step", "return")
+    row = {"seeds": len(runs), "done": sum(r["status"] == "done" for r in runs), "reported_seeds": len(curves),
            "last_step": steps[-1] if steps else None, "evaluations": len(steps)}
     if steps:
         (paper, paper_std), (final, final_std) = analysis.paper_protocol(curves), analysis.final_protocol(curves)
         row.update(paper=paper, paper_std=paper_std, paper_fraction=_finite(analysis.fraction(paper, expert_return)),
                    final=final, final_std=final_std, final_fraction=_finite(analysis.fraction(final, expert_return)))
     for key in ANALYSIS_KEYS:  # each seed's mean over its last 5 logged values, then the mean over seeds
-        finals = [np.mean(v[-analysis.FINAL_EVALS:]) for r in runs
+        finals = [np.mean(v[-analysis.FINAL_EVALS:]) for r in reported
                   if (v := [m[key] for m in r["analysis"] if m.get(key) is not None])]
         row[key] = float(np.mean(finals)) if finals else None
     return row
@@ -102,21 +111,26 @@ def markdown_table(results: dict) -> str:
              f"- Final return: {results['protocols']['final']}.",
              ("- × expert: the value divided by the expert return, the mean return of all episodes of the task's "
               "expert dataset (meta/sd2ail.json)."),
-             "- Seeds are aligned on the evaluation steps they all have; *last step* is the last of those.",
+             ("- Each row reports its finished seeds (a row with none finished shows its seeds in progress, as an "
+              "interim view); they are aligned on the evaluation steps they all have; *last step* is the last of "
+              "those. ± is the population std over seeds (ddof 0, as the reference's np.std); none for one seed."),
              ("- FD: Fréchet distance to the real expert (s, a) (model space: observations normalised by the expert "
               "statistics, actions in [-1, 1]) of the pseudo-expert buffer and of the random warm-up transitions; "
               "corr: Pearson correlation of the surrogate and the env reward on the agent batch of an update. Each "
               "seed's mean over its last 5 logged values, then the mean over seeds."), "",
-             ("| task | trajectories | variant | seeds evaluated / done / planned | last step | paper protocol "
+             ("| task | trajectories | variant | seeds reported / done / planned | last step | paper protocol "
               "| × expert | final return | × expert | FD pseudo–real | FD random–real | reward–env corr |"),
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["table"]:
+        spread = row["reported_seeds"] > 1
         lines.append(
             f"| {row['env']} | {row['trajectories']} | {row['variant']} "
-            f"| {row['evaluated_seeds']} / {row['done']} / {row['seeds']} "
+            f"| {row['reported_seeds']} / {row['done']} / {row['seeds']} "
             f"| {row['last_step'] if row['last_step'] is not None else '–'} "
-            f"| {_cell(row.get('paper'), row.get('paper_std'))} | {_cell(row.get('paper_fraction'), fmt='.3f')} "
-            f"| {_cell(row.get('final'), row.get('final_std'))} | {_cell(row.get('final_fraction'), fmt='.3f')} "
+            f"| {_cell(row.get('paper'), row.get('paper_std') if spread else None)} "
+            f"| {_cell(row.get('paper_fraction'), fmt='.3f')} "
+            f"| {_cell(row.get('final'), row.get('final_std') if spread else None)} "
+            f"| {_cell(row.get('final_fraction'), fmt='.3f')} "
             f"| {_cell(row['fd_pseudo_real'], fmt='.2f')} | {_cell(row['fd_random_real'], fmt='.2f')} "
             f"| {_cell(row['reward_env_corr'], fmt='.3f')} |")
     lines += ["", "## Discriminator diagnostics", "",
@@ -150,7 +164,7 @@ def plot_group(out: Path, task: str, n: int, runs: list[dict], expert_return: fl
     import matplotlib.pyplot as plt
 
     labels = list(dict.fromkeys(r["label"] for r in runs))
-    by_label = {label: [r for r in runs if r["label"] == label] for label in labels}
+    by_label = {label: _reported([r for r in runs if r["label"] == label]) for label in labels}
     title = f"{TASKS[task]}, {n} expert trajector{'y' if n == 1 else 'ies'}"
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for label, group in by_label.items():

@@ -16,6 +16,7 @@ from lerobot.policies.factory import make_policy
 from safetensors.torch import load_file
 
 from lerobot_sd2ail import analysis
+from lerobot_sd2ail.bench_report import summarise
 from lerobot_sd2ail.cli import main
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
@@ -88,6 +89,23 @@ def test_paper_and_final_protocols_by_hand():
     assert analysis.final_protocol(curves) == pytest.approx((11.0, 4.0))
     assert analysis.final_protocol([[1.0, 3.0]]) == pytest.approx((2.0, 0.0))  # fewer than 5: all of them
     assert analysis.fraction(15.0, 30.0) == 0.5 and np.isnan(analysis.fraction(1.0, 0.0))
+
+
+def test_rows_report_finished_seeds_and_show_running_ones_only_while_none_has_finished():
+    def run(seed: int, status: str, returns: list[float]) -> dict:
+        evals = [{"step": 10 * (i + 1), "return": r} for i, r in enumerate(returns)]
+        analysis_log = [{"env_steps": e["step"], "reward_env_corr": e["return"] / 100} for e in evals]
+        return {"seed": seed, "status": status, "evals": evals, "analysis": analysis_log}
+
+    done = [run(0, "done", [0, 10, 20, 10, 0, 0, 5]), run(1, "done", [10, 20, 30, 20, 10, 0, 15])]
+    running = run(2, "started", [100, 100])
+    row = summarise([*done, running], expert_return=30.0)
+    assert (row["seeds"], row["done"], row["reported_seeds"], row["last_step"]) == (3, 2, 2, 70)
+    assert (row["paper"], row["paper_std"], row["final"], row["final_std"]) == pytest.approx((15.0, 5.0, 11.0, 4.0))
+    assert row["paper_fraction"] == pytest.approx(0.5) and row["reward_env_corr"] == pytest.approx(0.11)
+    interim = summarise([running, run(3, "interrupted", [50, 70, 90])], expert_return=30.0)
+    assert (interim["done"], interim["reported_seeds"], interim["last_step"]) == (0, 2, 20)
+    assert interim["final"] == pytest.approx((100 + 60) / 2)
 
 
 # ------------------------------------------------------------------------------------------------ training metrics
@@ -234,7 +252,7 @@ def test_table_and_plots_from_the_json(bench: dict):
         paper, final = smoothed_max(curve), float(np.mean(curve[-5:]))
         row = next(line for line in table.splitlines() if line.startswith(f"| Hopper-v5 | 1 | {label} |"))
         cells = [c.strip() for c in row.strip("|").split("|")]
-        assert cells[3:9] == ["1 / 1 / 1", "200", f"{paper:.1f} ± 0.0", f"{paper / expert:.3f}", f"{final:.1f} ± 0.0",
+        assert cells[3:9] == ["1 / 1 / 1", "200", f"{paper:.1f}", f"{paper / expert:.3f}", f"{final:.1f}",
                               f"{final / expert:.3f}"]
     for name in ("curves_hopper_traj1.png", "analysis_hopper_traj1.png", "discriminator_hopper_traj1.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
