@@ -299,16 +299,17 @@ class SD2AILPolicy(PreTrainedPolicy):
         signals = SignalCheckpointer(ctx) if ctx is not None else None
         seed = ctx.seed if ctx is not None and ctx.seed is not None else 0
         rng_state = torch.Generator().manual_seed(seed).get_state()
-        self._run = OnlineRun(experts, replay, pseudo, collector, signals, rng_state, tau_conf=cfg.tau_init)
-        self._run.log_clock = (time.perf_counter(), 0)
+        run = OnlineRun(experts, replay, pseudo, collector, signals, rng_state, tau_conf=cfg.tau_init)
         logging.info(
             "sd2ail: %d expert trajectories (%d frames) of %s; variant: %s",
             len(trajectories), x.shape[0], cfg.env_task, self.variant_name(),
         )
         if ctx is not None and ctx.resume_dir is not None:
-            self._run.load_state_dict(*load_state(ctx.resume_dir / STATE_DIR))
+            run.load_state_dict(*load_state(ctx.resume_dir / STATE_DIR))
             logging.info("sd2ail: resumed buffers and env state from %s", ctx.resume_dir / STATE_DIR)
-        return self._run
+        run.log_clock = (time.perf_counter(), run.collector.env_steps if online else run.updates)  # the rate's origin
+        self._run = run
+        return run
 
     @torch.no_grad()
     def _fit_obs_normalisation(self, observations: np.ndarray) -> None:

@@ -289,7 +289,10 @@ def load_state(directory: Path) -> tuple[dict[str, torch.Tensor], dict]:
 
 
 class SignalCheckpointer:
-    """On SIGINT/SIGTERM, finish the current update, write a full lerobot-train checkpoint, then exit."""
+    """On SIGINT/SIGTERM, finish the current update, write a full lerobot-train checkpoint, then exit.
+
+    A second signal gets Python's default behaviour (SIGINT: KeyboardInterrupt; SIGTERM: exit at once), so a run that
+    no longer updates (final save, eval, Hub push) can still be stopped."""
 
     def __init__(self, context: TrainContext):
         import signal
@@ -300,7 +303,11 @@ class SignalCheckpointer:
             signal.signal(sig, self._request)
 
     def _request(self, signum: int, _frame) -> None:
+        import signal
+
         self.requested = signum
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     def checkpoint_if_requested(self, policy: torch.nn.Module) -> None:
         """Called at the start of an update, when the previous one is complete."""
@@ -316,17 +323,35 @@ class SignalCheckpointer:
         loc = frame.f_locals
         cfg = self.context.train_cfg
         checkpoint_dir = get_step_checkpoint_dir(cfg.output_dir, cfg.steps, loc["step"])
-        logging.warning("signal %s: writing checkpoint %s before exiting", self.requested, checkpoint_dir)
-        save_checkpoint(
-            checkpoint_dir=checkpoint_dir,
-            step=loc["step"],
-            cfg=cfg,
-            policy=policy,
-            optimizer=loc["optimizer"],
-            scheduler=loc.get("lr_scheduler"),
-            preprocessor=loc["preprocessor"],
-            postprocessor=loc["postprocessor"],
-        )
+        if is_complete_checkpoint(checkpoint_dir, loc["step"]):  # just saved or resumed from: same state, keep it
+            logging.warning("signal %s: checkpoint %s is already written; exiting", self.requested, checkpoint_dir)
+        else:
+            logging.warning("signal %s: writing checkpoint %s before exiting", self.requested, checkpoint_dir)
+            save_checkpoint(
+                checkpoint_dir=checkpoint_dir,
+                step=loc["step"],
+                cfg=cfg,
+                policy=policy,
+                optimizer=loc["optimizer"],
+                scheduler=loc.get("lr_scheduler"),
+                preprocessor=loc["preprocessor"],
+                postprocessor=loc["postprocessor"],
+            )
         update_last_checkpoint(checkpoint_dir)
         raise SystemExit(128 + self.requested)
+
+
+def is_complete_checkpoint(checkpoint_dir: Path, step: int) -> bool:
+    """Whether `checkpoint_dir` is the finished checkpoint of `step`: lerobot-train points `last` at a checkpoint only
+    after writing all of it, and a resumed run starts from `last`."""
+    from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, TRAINING_STATE_DIR, TRAINING_STEP
+
+    last = checkpoint_dir.parent / LAST_CHECKPOINT_LINK
+    step_file = checkpoint_dir / TRAINING_STATE_DIR / TRAINING_STEP
+    if checkpoint_dir.parent.name != CHECKPOINTS_DIR or not last.is_symlink() or not step_file.is_file():
+        return False
+    try:
+        return last.resolve() == checkpoint_dir.resolve() and json.loads(step_file.read_text()).get("step") == step
+    except (ValueError, AttributeError):
+        return False
 

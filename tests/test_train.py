@@ -216,6 +216,40 @@ def test_clear_errors_before_training(hopper_demos, tmp_path: Path, extra: list[
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
+def test_a_signal_at_the_step_of_the_last_checkpoint_keeps_it_as_written(trained: Path, tmp_path: Path):
+    """Right after a save (or a resume) the state is that checkpoint's: a signal then must not rewrite it in place."""
+    import shutil
+    from types import SimpleNamespace
+
+    from lerobot_sd2ail.online import SignalCheckpointer, TrainContext, is_complete_checkpoint
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run, symlinks=True)
+    last = (run / "checkpoints" / "last").resolve()
+    step = int(last.name)
+    assert step == 200 and is_complete_checkpoint(last, step) and not is_complete_checkpoint(last, step + 1)
+    assert not is_complete_checkpoint(run / "checkpoints" / "000100", 100)  # written, but not the one `last` names
+    written = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in last.rglob("*") if p.is_file()}
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        context = TrainContext(step, 3, [0], "mujoco", "Hopper-v5", {}, None, 1, 0,
+                               SimpleNamespace(output_dir=run, steps=step))
+        checkpointer = SignalCheckpointer(context)
+        checkpointer._request(signal.SIGTERM, None)
+        # a second signal is Python's default again: a run past its last update can still be stopped
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+        assert signal.getsignal(signal.SIGINT) == signal.default_int_handler
+        optimizer = preprocessor = postprocessor = None  # the locals of lerobot-train's loop that the saver reads
+        with pytest.raises(SystemExit) as exited:
+            checkpointer.checkpoint_if_requested(policy=None)
+        assert exited.value.code == 128 + signal.SIGTERM and (optimizer, preprocessor, postprocessor) == (None,) * 3
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in last.rglob("*") if p.is_file()} == written
+    assert (run / "checkpoints" / "last").resolve() == last
+
+
 def test_sigterm_writes_a_checkpoint_then_the_run_resumes(hopper_demos, tmp_path: Path):
     out, log = tmp_path / "run", tmp_path / "log.txt"
     args = [*TINY, *data_args(hopper_demos), "--steps=100000", "--save_freq=100000", f"--output_dir={out}"]
