@@ -100,9 +100,7 @@ def read_summary(directory: Path) -> dict[str, Any]:
 def lerobot_step(policy: SD2AILPolicy) -> int:
     """lerobot-train steps done by the run (one step = env_steps_per_update env steps, warm-up included)."""
     run = policy._run
-    if run is None:
-        return 0
-    return run.collector.env_steps // policy.config.env_steps_per_update if run.collector else run.updates
+    return 0 if run is None else run.lerobot_steps(policy.config.env_steps_per_update)
 
 
 @torch.no_grad()

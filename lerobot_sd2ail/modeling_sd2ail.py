@@ -155,7 +155,11 @@ class SD2AILPolicy(PreTrainedPolicy):
         if run.signals is not None:
             run.signals.checkpoint_if_requested(self)
         with run.own_rng():
-            return self._update_losses(run)
+            loss, metrics = self._update_losses(run)
+        ctx = self._context
+        if run.signals is not None and run.lerobot_steps(self.config.env_steps_per_update) >= ctx.steps:
+            run.signals.release()  # the last update
+        return loss, metrics
 
     def _update_losses(self, run: OnlineRun) -> tuple[Tensor, dict]:
         cfg = self.config

@@ -230,6 +230,10 @@ class OnlineRun:
     did_update: bool = False
     log_clock: tuple[float, int] = (0.0, 0)
 
+    def lerobot_steps(self, env_steps_per_update: int) -> int:
+        """lerobot-train steps done (one step = env_steps_per_update env steps, warm-up included; BC: updates)."""
+        return self.collector.env_steps // env_steps_per_update if self.collector else self.updates
+
     def state_dict(self) -> tuple[dict[str, Tensor], dict]:
         tensors, scalars = self.experts.state_dict()
         for part in (self.replay, self.collector):
@@ -291,23 +295,27 @@ def load_state(directory: Path) -> tuple[dict[str, torch.Tensor], dict]:
 class SignalCheckpointer:
     """On SIGINT/SIGTERM, finish the current update, write a full lerobot-train checkpoint, then exit.
 
-    A second signal gets Python's default behaviour (SIGINT: KeyboardInterrupt; SIGTERM: exit at once), so a run that
-    no longer updates (final save, eval, Hub push) can still be stopped."""
+    `release()` after the last update gives the signals back, so lerobot-train's final save, eval and Hub push can be
+    stopped as usual."""
 
     def __init__(self, context: TrainContext):
         import signal
 
         self.context = context
         self.requested: int | None = None
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._request)
+        self.previous = {sig: signal.signal(sig, self._request) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _request(self, signum: int, _frame) -> None:
+        self.requested = signum
+
+    def release(self) -> None:
+        """Restore the handlers found at start (a signal noted during the last update: the run finishes)."""
         import signal
 
-        self.requested = signum
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        if self.requested is not None:
+            logging.warning("signal %s during the last update: finishing the run; signal again to stop", self.requested)
 
     def checkpoint_if_requested(self, policy: torch.nn.Module) -> None:
         """Called at the start of an update, when the previous one is complete."""

@@ -236,9 +236,6 @@ def test_a_signal_at_the_step_of_the_last_checkpoint_keeps_it_as_written(trained
                                SimpleNamespace(output_dir=run, steps=step))
         checkpointer = SignalCheckpointer(context)
         checkpointer._request(signal.SIGTERM, None)
-        # a second signal is Python's default again: a run past its last update can still be stopped
-        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
-        assert signal.getsignal(signal.SIGINT) == signal.default_int_handler
         optimizer = preprocessor = postprocessor = None  # the locals of lerobot-train's loop that the saver reads
         with pytest.raises(SystemExit) as exited:
             checkpointer.checkpoint_if_requested(policy=None)
@@ -248,6 +245,29 @@ def test_a_signal_at_the_step_of_the_last_checkpoint_keeps_it_as_written(trained
             signal.signal(sig, handler)
     assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in last.rglob("*") if p.is_file()} == written
     assert (run / "checkpoints" / "last").resolve() == last
+
+
+def test_signals_are_given_back_after_the_last_update():
+    """lerobot-train's final save, eval and Hub push come after the last update: Ctrl-C / SIGTERM must work there."""
+    from types import SimpleNamespace
+
+    from lerobot_sd2ail.online import SignalCheckpointer, TrainContext
+
+    def mine(signum, frame) -> None:
+        raise AssertionError("not called")
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for sig in handlers:
+            signal.signal(sig, mine)
+        context = TrainContext(10, 0, None, "mujoco", "Hopper-v5", {}, None, 1, 0, SimpleNamespace())
+        checkpointer = SignalCheckpointer(context)
+        assert all(signal.getsignal(sig) == checkpointer._request for sig in handlers)
+        checkpointer.release()
+        assert all(signal.getsignal(sig) is mine for sig in handlers)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 def test_sigterm_writes_a_checkpoint_then_the_run_resumes(hopper_demos, tmp_path: Path):
