@@ -332,7 +332,7 @@ class SignalCheckpointer:
         cfg = self.context.train_cfg
         checkpoint_dir = get_step_checkpoint_dir(cfg.output_dir, cfg.steps, loc["step"])
         if is_complete_checkpoint(checkpoint_dir, loc["step"]):  # just saved or resumed from: same state, keep it
-            logging.warning("signal %s: checkpoint %s is already written; exiting", self.requested, checkpoint_dir)
+            logging.warning("signal %s: keeping written checkpoint %s before exiting", self.requested, checkpoint_dir)
         else:
             logging.warning("signal %s: writing checkpoint %s before exiting", self.requested, checkpoint_dir)
             save_checkpoint(
