@@ -108,14 +108,14 @@ def _check_matrix(name: str, values: np.ndarray, dim: int, task: str, what: str)
         raise DatasetValidationError(f"{name} has dim {values.shape[1]} but {task} {what} have dim {dim}")
 
 
-def _check_finite(name: str, values: np.ndarray, lengths: np.ndarray) -> None:
+def _check_finite(name: str, values: np.ndarray, lengths: np.ndarray, episode_ids: np.ndarray) -> None:
     bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
     if bad.any():
         frame = int(np.flatnonzero(bad)[0])
-        episode = int(np.searchsorted(np.cumsum(lengths), frame, side="right"))
-        raise DatasetValidationError(
-            f"{name} has {int(bad.sum())} frames with NaN/inf values, the first at frame {frame} (episode {episode})"
-        )
+        ends = np.cumsum(lengths)
+        k = int(np.searchsorted(ends, frame, side="right"))
+        raise DatasetValidationError(f"{name} has {int(bad.sum())} frames with NaN/inf values, the first at frame "
+                                     f"{frame - int(ends[k] - lengths[k])} of episode {int(episode_ids[k])}")
 
 
 def _check_arrays(
@@ -125,7 +125,9 @@ def _check_arrays(
     task: str,
     dims: tuple[int, int],
     rewards: np.ndarray | None,
+    episode_ids: np.ndarray | None = None,
 ) -> None:
+    """`episode_ids`: the episode index of each length, for error messages (default: 0, 1, ...)."""
     lengths = np.asarray(episode_lengths, dtype=np.int64)
     if len(lengths) == 0:
         raise DatasetValidationError(f"there are no episodes ({len(observations)} frames)")
@@ -140,10 +142,11 @@ def _check_arrays(
         raise DatasetValidationError(f"episode {int(np.flatnonzero(lengths <= 0)[0])} is empty (0 frames)")
     if lengths.sum() != frames:
         raise DatasetValidationError(f"episode lengths sum to {int(lengths.sum())} but there are {frames} frames")
-    _check_finite(OBS_STATE, observations, lengths)
-    _check_finite(ACTION, actions, lengths)
+    ids = np.arange(len(lengths)) if episode_ids is None else episode_ids
+    _check_finite(OBS_STATE, observations, lengths, ids)
+    _check_finite(ACTION, actions, lengths, ids)
     if rewards is not None:
-        _check_finite(REWARD, rewards, lengths)
+        _check_finite(REWARD, rewards, lengths, ids)
 
 
 def validate_arrays(
@@ -314,7 +317,7 @@ def validate_expert_dataset(
     if empty:
         raise DatasetValidationError(f"episode {empty[0]} of {root} is empty (0 frames)")
     observations, actions = _column(table, OBS_STATE).astype(np.float32), _column(table, ACTION).astype(np.float32)
-    _check_arrays(observations, actions, lengths, task, (obs_dim, act_dim), None)
+    _check_arrays(observations, actions, lengths, task, (obs_dim, act_dim), None, found)
     bounds = [(int(s), int(s + n)) for s, n in zip(starts, lengths, strict=True)]
     return ExpertArrays(observations, actions, episode_index, bounds, task)
 

@@ -97,12 +97,6 @@ def read_summary(directory: Path) -> dict[str, Any]:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def lerobot_step(policy: SD2AILPolicy) -> int:
-    """lerobot-train steps done by the run (one step = env_steps_per_update env steps, warm-up included)."""
-    run = policy._run
-    return 0 if run is None else run.lerobot_steps(policy.config.env_steps_per_update)
-
-
 @torch.no_grad()
 def expert_tau(policy: SD2AILPolicy) -> tuple[float, int] | None:
     """(tau = mean all-T D over every real expert frame of the run, frames), on a private fixed-seed RNG stream."""
@@ -126,7 +120,7 @@ def checkpoint_summary(policy: SD2AILPolicy) -> dict[str, Any]:
     if run is None:
         return summary
     episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
-    summary.update(step=lerobot_step(policy), updates=run.updates,
+    summary.update(step=run.lerobot_steps(cfg.env_steps_per_update), updates=run.updates,
                    env_steps=run.collector.env_steps if run.collector else 0,
                    pseudo_buffer=len(run.pseudo) if run.pseudo is not None else 0)
     summary["expert"] = {"repo_id": meta.repo_id if meta else None, "episodes": episodes,
@@ -257,14 +251,29 @@ def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
     return commit.oid
 
 
+def compatible_revision(repo_id: str) -> str:
+    """LeRobot's `get_safe_version` for this codebase version; a repo tagged only with formats it cannot read is a
+    one-line HubError naming its tags."""
+    from lerobot.datasets.backward_compatibility import CompatibilityError, ForwardCompatibilityError
+    from lerobot.datasets.utils import get_repo_versions, get_safe_version
+
+    try:
+        return get_safe_version(repo_id, CODEBASE_VERSION)
+    except (CompatibilityError, NotImplementedError) as e:  # NotImplementedError: lerobot's message for pre-v2.1 tags
+        tags = ", ".join(f"v{v}" for v in sorted(get_repo_versions(repo_id)))
+        fix = ("upgrade lerobot" if isinstance(e, ForwardCompatibilityError) else
+               f"convert it to {CODEBASE_VERSION} (v2.1: python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 "
+               f"--repo-id={repo_id})")
+        raise HubError(f"cannot download dataset {repo_id}: it is tagged {tags}, a format this lerobot (codebase "
+                       f"{CODEBASE_VERSION}) cannot read; {fix}") from e
+
+
 def download_dataset(repo_id: str) -> Path:
     """Download a dataset repo at LeRobot's codebase-version tag into $HF_LEROBOT_HOME/<repo_id>."""
-    from lerobot.datasets.utils import get_safe_version
-
     root = HF_LEROBOT_HOME / repo_id
     try:
         with hub_errors(f"download dataset {repo_id}"):
-            revision = get_safe_version(repo_id, CODEBASE_VERSION)
+            revision = compatible_revision(repo_id)
             snapshot_download(repo_id, repo_type="dataset", revision=revision, local_dir=root)
     except HFValidationError as e:
         raise HubError(f"dataset {repo_id} is neither a local folder nor a Hub dataset id") from e

@@ -352,14 +352,16 @@ class SignalCheckpointer:
 def is_complete_checkpoint(checkpoint_dir: Path, step: int) -> bool:
     """Whether `checkpoint_dir` is the finished checkpoint of `step`: lerobot-train points `last` at a checkpoint only
     after writing all of it, and a resumed run starts from `last`."""
-    from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, TRAINING_STATE_DIR, TRAINING_STEP
+    from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, TRAINING_STATE_DIR
+    from lerobot.utils.train_utils import load_training_step
 
     last = checkpoint_dir.parent / LAST_CHECKPOINT_LINK
-    step_file = checkpoint_dir / TRAINING_STATE_DIR / TRAINING_STEP
-    if checkpoint_dir.parent.name != CHECKPOINTS_DIR or not last.is_symlink() or not step_file.is_file():
+    if checkpoint_dir.parent.name != CHECKPOINTS_DIR or not last.is_symlink():
+        return False
+    if last.resolve() != checkpoint_dir.resolve():
         return False
     try:
-        return last.resolve() == checkpoint_dir.resolve() and json.loads(step_file.read_text()).get("step") == step
-    except (ValueError, AttributeError):
+        return load_training_step(checkpoint_dir / TRAINING_STATE_DIR) == step
+    except (OSError, ValueError, KeyError, TypeError):
         return False
 

@@ -132,8 +132,11 @@ class PrioritizedBuffer:
         return tensors, scalars
 
     def load_state_dict(self, prefix: str, tensors: dict[str, Tensor], scalars: dict) -> None:
-        count = int(scalars[f"{prefix}.count"])
-        self.data[:count] = tensors[f"{prefix}.data"]
+        count, data = int(scalars[f"{prefix}.count"]), tensors[f"{prefix}.data"]
+        if count > self.capacity or tuple(data.shape) != (count, self.data.shape[1]):
+            raise ValueError(f"saved buffer '{prefix}' holds {tuple(data.shape)} (count {count}) but this run's holds "
+                             f"at most ({self.capacity}, {self.data.shape[1]})")
+        self.data[:count] = data
         if f"{prefix}.info" in tensors:
             self.info[:count] = tensors[f"{prefix}.info"]
         self.tree = SumTree(self.capacity)

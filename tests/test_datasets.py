@@ -184,6 +184,23 @@ def test_validate_foreign_datasets(tmp_path: Path):
         validate_expert_dataset(foreign_dataset(tmp_path / "float64", wide))
 
 
+def test_a_nan_is_located_by_the_datasets_own_episode_index(tmp_path: Path):
+    """Episodes 1 and 2 selected, a NaN at frame 1 of episode 2: the error names episode 2, not the 2nd selected."""
+    features = {"observation.state": {"dtype": "float32", "shape": (11,), "names": None},
+                "action": {"dtype": "float32", "shape": (3,), "names": None}}
+    dataset = LeRobotDataset.create(REPO_ID, 125, features, root=tmp_path / "nan", use_videos=False)
+    for episode in range(3):
+        for frame in range(3):
+            state = np.full(11, np.nan if (episode, frame) == (2, 1) else 0.0, np.float32)
+            dataset.add_frame({"observation.state": state, "action": np.zeros(3, np.float32), "task": TASK})
+        dataset.save_episode()
+    dataset.finalize()
+    assert validate_expert_dataset(tmp_path / "nan", episodes=[0, 1]).episode_bounds == [(0, 3), (3, 6)]
+    with pytest.raises(DatasetValidationError, match="observation.state has 1 frames with NaN/inf values, the first "
+                                                     "at frame 1 of episode 2$"):
+        validate_expert_dataset(tmp_path / "nan", episodes=[1, 2])
+
+
 def test_validate_missing_dataset_creates_nothing(tmp_path: Path):
     with pytest.raises(DatasetValidationError, match="no LeRobotDataset at .*meta/info.json does not exist"):
         load_expert_arrays(REPO_ID, tmp_path / "absent")
@@ -200,7 +217,7 @@ def test_validate_missing_dataset_creates_nothing(tmp_path: Path):
         (np.zeros((4, 11)), np.zeros((4, 3)), [2, 1], "episode lengths sum to 3 but there are 4 frames"),
         (np.zeros((4, 11)), np.zeros((4, 3)), [4, 0], r"episode 1 is empty \(0 frames\)"),
         (np.zeros((4, 11)), np.array([[0, 0, 0]] * 3 + [[0, np.inf, 0]]), [2, 2],
-         r"action has 1 frames with NaN/inf values, the first at frame 3 \(episode 1\)"),
+         "action has 1 frames with NaN/inf values, the first at frame 1 of episode 1"),
     ],
 )
 def test_validate_arrays_errors(obs, actions, lengths, message):
@@ -362,7 +379,7 @@ BAD_INPUTS = {
     "missing action": (lambda tmp: bad_d4rl(tmp, lambda a: a.pop("actions")), [],
                        "has no 'actions' (found: next_observations, observations, rewards, terminals, timeouts)"),
     "nan": (lambda tmp: bad_d4rl(tmp, set_nan), [],
-            "observation.state has 1 frames with NaN/inf values, the first at frame 5 (episode 0)"),
+            "observation.state has 1 frames with NaN/inf values, the first at frame 5 of episode 0"),
     "empty episode": (lambda tmp: ["convert", "--source", str(write_minari(
         tmp / "minari", [minari_episode(3, 0, terminated=True), minari_episode(0, 1), minari_episode(2, 2)]))],
         [], "episode 1 is empty (0 frames)"),

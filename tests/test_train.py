@@ -216,6 +216,43 @@ def test_clear_errors_before_training(hopper_demos, tmp_path: Path, extra: list[
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
+@pytest.mark.parametrize("tamper, message", [
+    (lambda t: t.__setitem__("expert0.data", torch.cat([t["expert0.data"]] * 2)),
+     "saved buffer 'expert0' holds (120, 14) (count 60) but this run's holds at most (60, 14)"),
+    (lambda t: t.pop("rng_state"), "does not fit this run (KeyError: 'rng_state')"),
+])
+def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(trained: Path, tmp_path: Path, tamper,
+                                                                              message: str):
+    import shutil
+
+    from safetensors.torch import save_file
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run, symlinks=True)
+    state = run / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"
+    tensors = load_file(str(state))
+    tamper(tensors)
+    save_file(tensors, str(state))
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    config = run / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    out = train([f"--config_path={config}", "--resume=true", "--steps=220", f"--output_dir={run}"], check=False)
+    assert out.returncode != 0 and message in out.stdout + out.stderr, (out.stdout + out.stderr)[-3000:]
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("text, complete", [('{"step": 5}', True), ('{"step": 4}', False), ("{}", False),
+                                            ("[5]", False), ("{not json", False), (None, False)])
+def test_a_checkpoint_is_complete_only_with_a_readable_step_that_last_names(tmp_path: Path, text, complete):
+    from lerobot_sd2ail.online import is_complete_checkpoint
+
+    checkpoint = tmp_path / "checkpoints" / "000005"
+    (checkpoint / "training_state").mkdir(parents=True)
+    if text is not None:
+        (checkpoint / "training_state" / "training_step.json").write_text(text)
+    (tmp_path / "checkpoints" / "last").symlink_to("000005")
+    assert is_complete_checkpoint(checkpoint, 5) is complete
+
+
 def test_a_signal_at_the_step_of_the_last_checkpoint_keeps_it_as_written(trained: Path, tmp_path: Path):
     """Right after a save (or a resume) the state is that checkpoint's: a signal then must not rewrite it in place."""
     import shutil
