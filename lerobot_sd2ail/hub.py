@@ -252,20 +252,27 @@ def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
 
 
 def compatible_revision(repo_id: str) -> str:
-    """LeRobot's `get_safe_version` for this codebase version; a repo tagged only with formats it cannot read is a
-    one-line HubError naming its tags."""
+    """LeRobot's `get_safe_version` for this codebase version; a repo without a codebase-version tag, or tagged only
+    with formats this lerobot cannot read, is a one-line HubError naming its tags."""
     from lerobot.datasets.backward_compatibility import CompatibilityError, ForwardCompatibilityError
     from lerobot.datasets.utils import get_repo_versions, get_safe_version
 
     try:
         return get_safe_version(repo_id, CODEBASE_VERSION)
+    except RevisionNotFoundError as e:  # lerobot's "must be tagged with a codebase version", with no HTTP response
+        raise HubError(f"cannot download dataset {repo_id}: it has no codebase-version tag (LeRobot datasets are "
+                       f"tagged with the version they are written in, e.g. {CODEBASE_VERSION})") from e
     except (CompatibilityError, NotImplementedError) as e:  # NotImplementedError: lerobot's message for pre-v2.1 tags
-        tags = ", ".join(f"v{v}" for v in sorted(get_repo_versions(repo_id)))
-        fix = ("upgrade lerobot" if isinstance(e, ForwardCompatibilityError) else
-               f"convert it to {CODEBASE_VERSION} (v2.1: python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 "
-               f"--repo-id={repo_id})")
-        raise HubError(f"cannot download dataset {repo_id}: it is tagged {tags}, a format this lerobot (codebase "
-                       f"{CODEBASE_VERSION}) cannot read; {fix}") from e
+        versions = sorted(set(get_repo_versions(repo_id)))  # branches and tags
+        if isinstance(e, ForwardCompatibilityError):
+            fix = "upgrade lerobot"
+        elif any((v.major, v.minor) == (2, 1) for v in versions):
+            fix = f"convert it: python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id={repo_id}"
+        else:
+            fix = "this lerobot has no converter from it; convert it to v2.1 with an older lerobot first"
+        formats = "a format" if len(versions) == 1 else "formats"
+        raise HubError(f"cannot download dataset {repo_id}: it is tagged {', '.join(f'v{v}' for v in versions)}, "
+                       f"{formats} this lerobot (codebase {CODEBASE_VERSION}) cannot read; {fix}") from e
 
 
 def download_dataset(repo_id: str) -> Path:

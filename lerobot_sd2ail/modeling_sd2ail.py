@@ -26,8 +26,8 @@ from lerobot_sd2ail.online import (
     SignalCheckpointer,
     TrainContext,
     find_train_context,
-    load_state,
     resolve_task,
+    resume_run,
     save_state,
     tune_allocator,
 )
@@ -309,11 +309,7 @@ class SD2AILPolicy(PreTrainedPolicy):
             len(trajectories), x.shape[0], cfg.env_task, self.variant_name(),
         )
         if ctx is not None and ctx.resume_dir is not None:
-            try:
-                run.load_state_dict(*load_state(ctx.resume_dir / STATE_DIR))
-            except (KeyError, IndexError, RuntimeError, TypeError) as e:  # ValueError: already a clear message
-                raise ValueError(f"SD2AIL training state in {ctx.resume_dir / STATE_DIR} does not fit this run "
-                                 f"({type(e).__name__}: {e})") from e
+            resume_run(run, ctx.resume_dir / STATE_DIR)
             logging.info("sd2ail: resumed buffers and env state from %s", ctx.resume_dir / STATE_DIR)
         run.log_clock = (time.perf_counter(), run.collector.env_steps if online else run.updates)  # the rate's origin
         self._run = run

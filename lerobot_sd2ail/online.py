@@ -292,6 +292,15 @@ def load_state(directory: Path) -> tuple[dict[str, torch.Tensor], dict]:
         raise ValueError(f"corrupted SD2AIL training state in {directory}: {e}") from e
 
 
+def resume_run(run: OnlineRun, directory: Path) -> None:
+    """Load what `save_state` wrote into `run`; a state that does not fit the run is one clear ValueError."""
+    tensors, scalars = load_state(directory)
+    try:
+        run.load_state_dict(tensors, scalars)
+    except (KeyError, IndexError, RuntimeError, TypeError, ValueError) as e:
+        raise ValueError(f"SD2AIL training state in {directory} does not fit this run ({type(e).__name__}: {e})") from e
+
+
 class SignalCheckpointer:
     """On SIGINT/SIGTERM, finish the current update, write a full lerobot-train checkpoint, then exit.
 

@@ -132,17 +132,17 @@ class PrioritizedBuffer:
         return tensors, scalars
 
     def load_state_dict(self, prefix: str, tensors: dict[str, Tensor], scalars: dict) -> None:
-        count, data = int(scalars[f"{prefix}.count"]), tensors[f"{prefix}.data"]
-        if count > self.capacity or tuple(data.shape) != (count, self.data.shape[1]):
-            raise ValueError(f"saved buffer '{prefix}' holds {tuple(data.shape)} (count {count}) but this run's holds "
-                             f"at most ({self.capacity}, {self.data.shape[1]})")
+        count, pos, data = int(scalars[f"{prefix}.count"]), int(scalars[f"{prefix}.pos"]), tensors[f"{prefix}.data"]
+        if count > self.capacity or tuple(data.shape) != (count, self.data.shape[1]) or not 0 <= pos < self.capacity:
+            raise ValueError(f"saved buffer '{prefix}' holds {tuple(data.shape)} (count {count}, position {pos}) but "
+                             f"this run's holds at most ({self.capacity}, {self.data.shape[1]})")
         self.data[:count] = data
         if f"{prefix}.info" in tensors:
             self.info[:count] = tensors[f"{prefix}.info"]
         self.tree = SumTree(self.capacity)
         if count:
             self.tree.update(torch.arange(count), tensors[f"{prefix}.priority"])
-        self.count, self.pos = count, int(scalars[f"{prefix}.pos"])
+        self.count, self.pos = count, pos
         self.max_priority = float(scalars[f"{prefix}.max_priority"])
 
 

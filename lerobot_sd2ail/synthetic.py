@@ -184,12 +184,11 @@ def write_pseudo_expert_dataset(
         raise DatasetValidationError("there are no pseudo-expert samples to write")
     obs_dim, act_dim, fps = task_info(task, task_kwargs)
     _check_arrays(data.observations, data.actions, [n], task, (obs_dim, act_dim), None)
-    if data.confidence.shape != (n,) or not np.isfinite(data.confidence).all():
-        raise DatasetValidationError(f"'{CONFIDENCE}' must be finite with one value per sample "
-                                     f"({data.confidence.shape[0]} values, {n} samples)")
-    if data.generated_at_step.shape != (n,):
-        raise DatasetValidationError(f"'{GENERATED_AT}' must have one value per sample "
-                                     f"({data.generated_at_step.shape[0]} values, {n} samples)")
+    for name, values in ((CONFIDENCE, data.confidence), (GENERATED_AT, data.generated_at_step)):
+        if np.shape(values) != (n,):
+            raise DatasetValidationError(f"'{name}' has shape {np.shape(values)} but there are {n} samples")
+    if not np.isfinite(data.confidence).all():
+        raise DatasetValidationError(f"'{CONFIDENCE}' has {int((~np.isfinite(data.confidence)).sum())} NaN/inf values")
     metadata = {"kind": KIND, "task": task, "task_kwargs": dict(task_kwargs or {}), "frames": n, **provenance,
                 CONFIDENCE: _range(data.confidence, mean=True), GENERATED_AT: _range(data.generated_at_step, False),
                 "frames_are_independent_samples": True}

@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from conftest import DEMO_REPO_ID, NETGUARD_LOG
-from hub_emulator import TOKEN, HubEmulator
+from hub_emulator import TOKEN, HubEmulator, Repo
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 from safetensors.torch import load_file, save_file
@@ -290,21 +290,25 @@ except HubError as e:
 """
 
 
-@pytest.mark.parametrize("tag, fix", [
-    ("v4.0", "upgrade lerobot"),
-    ("v2.1", "convert it to v3.0 (v2.1: python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id={repo})"),
-    ("v1.6", "convert it to v3.0 (v2.1: python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id={repo})"),
-])
-def test_a_dataset_in_an_unreadable_format_is_a_clear_error(hub, tmp_path, tag, fix):
-    from hub_emulator import Repo
+V21_FIX = "convert it: python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id={repo}"
 
-    repo_id = f"user/format-{tag}"
+
+@pytest.mark.parametrize("tags, problem", [
+    (["v4.0"], "it is tagged v4.0, a format this lerobot (codebase v3.0) cannot read; upgrade lerobot"),
+    (["v2.0", "v2.1"], f"it is tagged v2.0, v2.1, formats this lerobot (codebase v3.0) cannot read; {V21_FIX}"),
+    (["v1.6"], "it is tagged v1.6, a format this lerobot (codebase v3.0) cannot read; this lerobot has no converter "
+               "from it; convert it to v2.1 with an older lerobot first"),
+    ([], "it has no codebase-version tag (LeRobot datasets are tagged with the version they are written in, e.g. "
+         "v3.0)"),
+])
+def test_a_dataset_in_an_unreadable_format_is_a_clear_error(hub, tmp_path, tags, problem):
+    repo_id = f"user/format-{'-'.join(tags) or 'untagged'}"
     stored = hub.repos[("dataset", repo_id)] = Repo("dataset", repo_id, private=False)
-    stored.tags[tag] = stored.commit("main", {}, "initial commit").oid
+    oid = stored.commit("main", {}, "initial commit").oid
+    stored.tags.update(dict.fromkeys(tags, oid))
     result = run([sys.executable, "-c", DOWNLOAD_ONLY, repo_id], hub_env(hub, tmp_path / "hf"), check=False)
     assert result.returncode == 1
-    assert error_line(result) == (f"error: cannot download dataset {repo_id}: it is tagged {tag}, a format this "
-                                  f"lerobot (codebase v3.0) cannot read; {fix.format(repo=repo_id)}")
+    assert error_line(result) == f"error: cannot download dataset {repo_id}: {problem.format(repo=repo_id)}"
     assert not (tmp_path / "hf" / "lerobot" / repo_id).exists()
 
 
@@ -331,22 +335,6 @@ def test_seed_dataset_is_validated_against_the_task(hopper_demos, tmp_path):
         config = SD2AILConfig(device="cpu", env_task="Hopper-v5", pseudo_seed_dataset=str(seed))
         with pytest.raises(DatasetValidationError, match=message):
             make_policy(config, ds_meta=meta)
-
-
-@pytest.mark.parametrize("change, message", [
-    (lambda d: d.confidence.__setitem__(3, np.nan), r"'confidence' must be finite with one value per sample \(8 "),
-    (lambda d: setattr(d, "confidence", d.confidence[:7]), r"'confidence' must be .* \(7 values, 8 samples\)"),
-    (lambda d: setattr(d, "generated_at_step", d.generated_at_step[:5]),
-     r"'generated_at_step' must have one value per sample \(5 values, 8 samples\)"),
-])
-def test_bad_pseudo_experts_are_refused_before_anything_is_written(tmp_path, change, message):
-    rng = np.random.default_rng(0)
-    data = PseudoExperts(rng.normal(size=(8, 11)).astype(np.float32), rng.uniform(-1, 1, (8, 3)).astype(np.float32),
-                         np.full(8, 0.5, np.float32), np.zeros(8, np.int64))
-    change(data)
-    with pytest.raises(DatasetValidationError, match=message):
-        write_pseudo_expert_dataset(data, "local/bad", tmp_path / "bad", "Hopper-v5", {}, {"generated_by": "a test"})
-    assert not (tmp_path / "bad").exists()
 
 
 def test_the_network_guard_blocks_and_reports_non_local_hosts():

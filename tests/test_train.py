@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import pytest
 import torch
 from conftest import DEMO_REPO_ID
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 from lerobot_sd2ail.datasets import read_sd2ail_metadata
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
@@ -218,15 +219,11 @@ def test_clear_errors_before_training(hopper_demos, tmp_path: Path, extra: list[
 
 @pytest.mark.parametrize("tamper, message", [
     (lambda t: t.__setitem__("expert0.data", torch.cat([t["expert0.data"]] * 2)),
-     "saved buffer 'expert0' holds (120, 14) (count 60) but this run's holds at most (60, 14)"),
+     "saved buffer 'expert0' holds (120, 14) (count 60, position 0) but this run's holds at most (60, 14)"),
     (lambda t: t.pop("rng_state"), "does not fit this run (KeyError: 'rng_state')"),
 ])
 def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(trained: Path, tmp_path: Path, tamper,
                                                                               message: str):
-    import shutil
-
-    from safetensors.torch import save_file
-
     run = tmp_path / "run"
     shutil.copytree(trained, run, symlinks=True)
     state = run / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"
@@ -243,6 +240,7 @@ def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(tr
 @pytest.mark.parametrize("text, complete", [('{"step": 5}', True), ('{"step": 4}', False), ("{}", False),
                                             ("[5]", False), ("{not json", False), (None, False)])
 def test_a_checkpoint_is_complete_only_with_a_readable_step_that_last_names(tmp_path: Path, text, complete):
+    """What the signal handler relies on before keeping a checkpoint instead of rewriting it."""
     from lerobot_sd2ail.online import is_complete_checkpoint
 
     checkpoint = tmp_path / "checkpoints" / "000005"
@@ -255,7 +253,6 @@ def test_a_checkpoint_is_complete_only_with_a_readable_step_that_last_names(tmp_
 
 def test_a_signal_at_the_step_of_the_last_checkpoint_keeps_it_as_written(trained: Path, tmp_path: Path):
     """Right after a save (or a resume) the state is that checkpoint's: a signal then must not rewrite it in place."""
-    import shutil
     from types import SimpleNamespace
 
     from lerobot_sd2ail.online import SignalCheckpointer, TrainContext, is_complete_checkpoint
