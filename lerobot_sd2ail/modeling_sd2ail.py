@@ -91,7 +91,8 @@ class SD2AILPolicy(PreTrainedPolicy):
         self._run: OnlineRun | None = None
         self._analysis = TrainingAnalysis()
         self._pseudo_seed = None
-        if dataset_meta is not None and config.pseudo_seed_dataset:  # validated against the task before training
+        resuming = self._context is not None and self._context.resume_dir is not None  # the buffer comes back whole
+        if dataset_meta is not None and config.pseudo_seed_dataset and not resuming:  # validated before training
             from lerobot_sd2ail.synthetic import load_pseudo_seed
 
             self._pseudo_seed = load_pseudo_seed(self)

@@ -20,6 +20,7 @@ from safetensors.torch import load_file, save_file
 
 from lerobot_sd2ail.datasets import read_sd2ail_metadata
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+from lerobot_sd2ail.synthetic import PseudoExperts, write_pseudo_expert_dataset
 
 BIN = Path(sys.executable).parent
 PROBE = Path(__file__).parent.parent / "benchmarks" / "probe_discriminator.py"
@@ -215,6 +216,24 @@ def test_clear_errors_before_training(hopper_demos, tmp_path: Path, extra: list[
                 check=False)
     assert out.returncode != 0 and message in out.stdout + out.stderr
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_a_seeded_run_resumes_without_reading_its_seed_dataset_again(hopper_demos, tmp_path: Path):
+    """The pseudo buffer, seed samples included, comes back from the checkpoint: the seed may be gone by then."""
+    rng = np.random.default_rng(0)
+    seed = write_pseudo_expert_dataset(
+        PseudoExperts(rng.normal(size=(40, 11)).astype(np.float32), rng.uniform(-1, 1, (40, 3)).astype(np.float32),
+                      np.full(40, 0.9, np.float32), np.zeros(40, np.int64)),
+        "local/seed", tmp_path / "seed", "Hopper-v5", {}, {"generated_by": "a test", "source": "random numbers"})
+    run = tmp_path / "run"
+    first = train([*TINY, *data_args(hopper_demos), "--steps=60", "--save_freq=60", f"--output_dir={run}",
+                   f"--policy.pseudo_seed_dataset={seed}"])
+    assert "seeded 40 pseudo-experts" in first.stdout + first.stderr
+    shutil.rmtree(seed)
+    train([f"--config_path={run / 'checkpoints/last/pretrained_model/train_config.json'}", "--resume=true",
+           "--steps=80"])
+    scalars = json.loads((run / "checkpoints" / "000080" / "sd2ail_state" / "state.json").read_text())
+    assert scalars["env.steps"] == 80 and scalars["pseudo.count"] >= 40
 
 
 @pytest.mark.parametrize("tamper, message", [
