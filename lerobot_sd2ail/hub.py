@@ -236,7 +236,8 @@ def push_pseudo_export(policy: SD2AILPolicy, output_dir: Path) -> None:
 def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
     """Upload a local pseudo-expert LeRobotDataset (its README.md is the card) and tag LeRobot's codebase version.
 
-    Like `LeRobotDataset.push_to_hub`, minus its `RepoCard.validate()` call; stale remote data/meta files are deleted.
+    Like `LeRobotDataset.push_to_hub`, minus its `RepoCard.validate()` call, and with the tag on this upload's commit;
+    stale remote data/meta files are deleted.
     """
     with hub_errors(f"push dataset {repo_id}", local=root):
         api = HfApi()
@@ -246,7 +247,7 @@ def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
                                    delete_patterns=["data/*", "meta/*"])
         with suppress(RevisionNotFoundError):
             api.delete_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
-        api.create_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
+        api.create_tag(repo_id, tag=CODEBASE_VERSION, revision=commit.oid, repo_type="dataset")
     logging.info("sd2ail: pushed %s to %s", root, commit.commit_url)
     return commit.oid
 

@@ -211,7 +211,7 @@ def test_synthesize_from_a_hub_id_and_push(synthesized, hub):
     assert len(data) == 300 and (data.confidence > meta["tau"]).all() and (data.generated_at_step == 80).all()
     remote = hub.files("dataset", SYNTH)
     assert {k: v for k, v in remote.items() if k != ".gitattributes"} == local_files(synthesized)
-    assert set(hub.repo("dataset", SYNTH).tags) == {"v3.0"}
+    assert hub.repo("dataset", SYNTH).tags == {"v3.0": hub.repo("dataset", SYNTH).branches["main"]}
     card = remote["README.md"].decode()
     for text in ("independent diffusion samples, not time series", f"{meta['tau']:.6g} (mean D of the checkpoint's",
                  f"{meta['candidates']} → 300", "| `generated_at_step` (min – max) | 80 – 80 |", f'("{SYNTH}")'):
