@@ -186,7 +186,7 @@ def test_pseudo_experts_exported_at_checkpoints_and_pushed(pushed, hub):
     final, at_checkpoint = out / "pseudo_experts", out / "checkpoints" / "last" / "pseudo_experts"
     remote = hub.files("dataset", BUFFER)
     assert remote.pop(".gitattributes") and remote == local_files(final)
-    assert set(hub.repo("dataset", BUFFER).tags) == {"v3.0"}
+    assert hub.repo("dataset", BUFFER).tags == {"v3.0": hub.repo("dataset", BUFFER).branches["main"]}
     data = read_pseudo_expert_dataset(final, "Hopper-v5")
     state = load_file(str(out / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"))
     policy = SD2AILPolicy.from_pretrained(out / "checkpoints" / "last" / "pretrained_model")

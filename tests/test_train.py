@@ -233,7 +233,10 @@ def test_a_seeded_run_resumes_without_reading_its_seed_dataset_again(hopper_demo
     train([f"--config_path={run / 'checkpoints/last/pretrained_model/train_config.json'}", "--resume=true",
            "--steps=80"])
     scalars = json.loads((run / "checkpoints" / "000080" / "sd2ail_state" / "state.json").read_text())
-    assert scalars["env.steps"] == 80 and scalars["pseudo.count"] >= 40
+    assert scalars["env.steps"] == 80
+    at_60, at_80 = (load_file(str(run / "checkpoints" / step / "sd2ail_state" / "buffers.safetensors"))["pseudo.data"]
+                    for step in ("000060", "000080"))
+    assert at_60.shape[0] >= 40 and torch.equal(at_80[: at_60.shape[0]], at_60)  # seed samples first, then generated
 
 
 @pytest.mark.parametrize("tamper, message", [
