@@ -18,7 +18,7 @@ BUNDLED = [  # (task, expert checkpoint, demonstrations, the issue's target retu
     ("HalfCheetah-v5", "experts/halfcheetah", "halfcheetah_expert", 4500.0),
     ("Ant-v5", "experts/ant", "ant_expert", 3500.0),
 ]
-BELOW_TARGET = {"Ant-v5"}  # an interim expert of a run still training (README Status); re-bundle, then drop it here
+BELOW_TARGET = {"Ant-v5"}  # interim expert of a run still training: eval 3699.7 but demonstrations 3310.6 (README)
 REPLAY_STEPS = 200
 
 
