@@ -160,6 +160,19 @@ class SD2AILConfig(PreTrainedConfig):
         return self.uses_discriminator and self.use_pseudo_experts and self.discriminator_type == "diffusion"
 
     @property
+    def variant(self) -> str:
+        """The paper row this configuration implements."""
+        if self.behavior_cloning:
+            return "BC"
+        if self.reward_source == "env":
+            return "SAC (env reward)"
+        if self.discriminator_type == "mlp":
+            return "GAIL (MLP discriminator)"
+        names = {(True, True): "SD2AIL", (False, False): "DiffAIL", (True, False): "pseudo-only",
+                 (False, True): "PEDR-only"}
+        return names[(self.use_pseudo_experts, self.use_pedr)]
+
+    @property
     def pseudo_batch_size(self) -> int:
         return self.pseudo_to_real_ratio * self.expert_batch_size
 

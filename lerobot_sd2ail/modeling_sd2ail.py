@@ -92,10 +92,14 @@ class SD2AILPolicy(PreTrainedPolicy):
         self._analysis = TrainingAnalysis()
         self._pseudo_seed = None
         resuming = self._context is not None and self._context.resume_dir is not None  # the buffer comes back whole
-        if dataset_meta is not None and config.pseudo_seed_dataset and not resuming:  # validated before training
-            from lerobot_sd2ail.synthetic import load_pseudo_seed
+        if dataset_meta is not None and config.pseudo_seed_dataset:
+            if resuming:
+                logging.info("sd2ail: resuming, so the pseudo-expert buffer comes from the checkpoint; "
+                             "pseudo_seed_dataset=%s is not read", config.pseudo_seed_dataset)
+            else:  # validated before training
+                from lerobot_sd2ail.synthetic import load_pseudo_seed
 
-            self._pseudo_seed = load_pseudo_seed(self)
+                self._pseudo_seed = load_pseudo_seed(self)
 
     def _inference_dtype(self) -> torch.dtype | None:
         """bfloat16 for the no-grad diffusion passes when asked, or on 'auto' where the device has native bf16."""
@@ -307,7 +311,7 @@ class SD2AILPolicy(PreTrainedPolicy):
         run = OnlineRun(experts, replay, pseudo, collector, signals, rng_state, tau_conf=cfg.tau_init)
         logging.info(
             "sd2ail: %d expert trajectories (%d frames) of %s; variant: %s",
-            len(trajectories), x.shape[0], cfg.env_task, self.variant_name(),
+            len(trajectories), x.shape[0], cfg.env_task, cfg.variant,
         )
         if ctx is not None and ctx.resume_dir is not None:
             resume_run(run, ctx.resume_dir / STATE_DIR)
@@ -323,19 +327,6 @@ class SD2AILPolicy(PreTrainedPolicy):
         obs = torch.from_numpy(observations).double()
         self.obs_mean.copy_(obs.mean(dim=0))
         self.obs_std.copy_(obs.std(dim=0, correction=0).clamp(min=self.config.obs_std_floor))
-
-    def variant_name(self) -> str:
-        """The paper row this configuration implements."""
-        cfg = self.config
-        if cfg.behavior_cloning:
-            return "BC"
-        if cfg.reward_source == "env":
-            return "SAC (env reward)"
-        if cfg.discriminator_type == "mlp":
-            return "GAIL (MLP discriminator)"
-        names = {(True, True): "SD2AIL", (False, False): "DiffAIL", (True, False): "pseudo-only",
-                 (False, True): "PEDR-only"}
-        return names[(cfg.use_pseudo_experts, cfg.use_pedr)]
 
     def _log(
         self, run: OnlineRun, metrics: dict[str, float], rewards: tuple[Tensor, Tensor] | None = None

@@ -365,9 +365,8 @@ def is_complete_checkpoint(checkpoint_dir: Path, step: int) -> bool:
     from lerobot.utils.train_utils import load_training_step
 
     last = checkpoint_dir.parent / LAST_CHECKPOINT_LINK
-    if checkpoint_dir.parent.name != CHECKPOINTS_DIR or not last.is_symlink():
-        return False
-    if last.resolve() != checkpoint_dir.resolve():
+    in_place = checkpoint_dir.parent.name == CHECKPOINTS_DIR and last.is_symlink()
+    if not in_place or last.resolve() != checkpoint_dir.resolve():
         return False
     try:
         return load_training_step(checkpoint_dir / TRAINING_STATE_DIR) == step

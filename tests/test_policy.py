@@ -288,7 +288,7 @@ def test_forward_metrics_and_save_load(hopper_demos, tmp_path):
 )
 def test_every_variant_builds_and_trains(hopper_demos, overrides, name):
     policy = make(hopper_demos, **overrides)
-    assert policy.variant_name() == name
+    assert policy.config.variant == name
     loss, metrics = train_steps(policy, 25)
     assert torch.isfinite(loss) and loss.requires_grad
     assert ("pseudo_buffer" in metrics) == (name in ("SD2AIL", "pseudo-only"))

@@ -230,8 +230,9 @@ def test_a_seeded_run_resumes_without_reading_its_seed_dataset_again(hopper_demo
                    f"--policy.pseudo_seed_dataset={seed}"])
     assert "seeded 40 pseudo-experts" in first.stdout + first.stderr
     shutil.rmtree(seed)
-    train([f"--config_path={run / 'checkpoints/last/pretrained_model/train_config.json'}", "--resume=true",
-           "--steps=80"])
+    resumed = train([f"--config_path={run / 'checkpoints/last/pretrained_model/train_config.json'}", "--resume=true",
+                     "--steps=80"])
+    assert f"pseudo_seed_dataset={seed} is not read" in resumed.stdout + resumed.stderr
     scalars = json.loads((run / "checkpoints" / "000080" / "sd2ail_state" / "state.json").read_text())
     assert scalars["env.steps"] == 80
     at_60, at_80 = (load_file(str(run / "checkpoints" / step / "sd2ail_state" / "buffers.safetensors"))["pseudo.data"]
