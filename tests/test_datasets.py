@@ -1,14 +1,10 @@
-"""record / convert / validate / load expert LeRobotDatasets, through the real CLI and the real LeRobot API."""
+"""record / validate / load expert LeRobotDatasets and bad CLI input, through the real CLI and LeRobot API."""
 
 import gc
-import json
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import gymnasium as gym
-import h5py
 import numpy as np
 import pytest
 import torch
@@ -17,6 +13,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.policies.sac.configuration_sac import ActorNetworkConfig, CriticNetworkConfig, SACConfig
 from lerobot.utils.random_utils import set_seed
+from source_files import d4rl_arrays, minari_episode, write_h5, write_minari
 
 from lerobot_sd2ail.cli import main
 from lerobot_sd2ail.datasets import (
@@ -223,107 +220,6 @@ def test_validate_missing_dataset_creates_nothing(tmp_path: Path):
 def test_validate_arrays_errors(obs, actions, lengths, message):
     with pytest.raises(DatasetValidationError, match=message):
         validate_arrays(obs, actions, lengths, TASK)
-
-
-def d4rl_arrays(n: int = 25) -> dict[str, np.ndarray]:
-    """A terminal at frame 6, a timeout at frame 14, then an unterminated 10-frame tail."""
-    rng = np.random.default_rng(0)
-    arrays = {
-        "observations": rng.standard_normal((n, 11)),
-        "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-        "rewards": rng.uniform(0, 3, n).astype(np.float32),
-        "terminals": np.zeros(n, dtype=bool),
-        "timeouts": np.zeros(n, dtype=bool),
-    }
-    arrays["terminals"][6] = arrays["timeouts"][14] = True
-    arrays["next_observations"] = np.roll(arrays["observations"], -1, axis=0)
-    return arrays
-
-
-def write_h5(path: Path, arrays: dict[str, np.ndarray]) -> Path:
-    with h5py.File(path, "w") as f:
-        for key, value in arrays.items():
-            f.create_dataset(key, data=value)
-    return path
-
-
-def test_convert_d4rl(tmp_path: Path, capsys):
-    arrays = d4rl_arrays()
-    source = write_h5(tmp_path / "hopper.hdf5", arrays)
-    code, _ = run_cli(["convert", "--source", str(source)] + output_args(tmp_path / "ds"), capsys)
-    assert code == 0
-    data = frames(tmp_path / "ds")
-    assert np.bincount(data["episode_index"]).tolist() == [7, 8, 10]
-    np.testing.assert_array_equal(data["observation.state"], arrays["observations"].astype(np.float32))
-    np.testing.assert_array_equal(data["action"], arrays["actions"])
-    np.testing.assert_array_equal(data["next.reward"], arrays["rewards"])
-    assert np.flatnonzero(data["next.done"]).tolist() == [6]
-    assert np.flatnonzero(data["next.truncated"]).tolist() == [14, 24]  # the tail's last frame is truncated
-    metadata = read_sd2ail_metadata(tmp_path / "ds")
-    assert metadata["source"] == {"type": "d4rl", "path": str(source.resolve()), "episodes": [0, 1, 2]}
-    assert metadata["episode_lengths"] == [7, 8, 10]
-    assert metadata["episode_returns"] == pytest.approx(
-        [arrays["rewards"][s:e].astype(np.float64).sum() for s, e in ((0, 7), (7, 15), (15, 25))], rel=1e-12
-    )
-
-
-def test_convert_keep_best_as_a_subprocess(tmp_path: Path):
-    arrays = d4rl_arrays()
-    source = write_h5(tmp_path / "hopper.hdf5", arrays)
-    returns = [arrays["rewards"][s:e].sum() for s, e in ((0, 7), (7, 15), (15, 25))]
-    best = sorted(np.argsort(returns)[::-1][:2].tolist())
-    cli = Path(sys.executable).parent / "lerobot-sd2ail"
-    argv = [str(cli), "convert", "--source", str(source), "--keep-best", "2"] + output_args(tmp_path / "ds")
-    result = subprocess.run(argv, capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    assert "wrote 2 episodes" in result.stdout
-    assert read_sd2ail_metadata(tmp_path / "ds")["source"]["episodes"] == best
-    bounds = [(0, 7), (7, 15), (15, 25)]
-    kept = np.concatenate([arrays["actions"][slice(*bounds[i])] for i in best])
-    np.testing.assert_array_equal(frames(tmp_path / "ds")["action"], kept)
-
-
-def write_minari(folder: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
-    (folder / "data").mkdir(parents=True)
-    with h5py.File(folder / "data" / "main_data.hdf5", "w") as f:
-        for i, episode in enumerate(episodes):
-            group = f.create_group(f"episode_{i}")
-            for key, value in episode.items():
-                group.create_dataset(key, data=value)
-            group.create_group("infos").create_dataset("x", data=np.zeros(len(episode["actions"])))
-    metadata = {"dataset_id": "mujoco/hopper/test-v0", "data_format": "hdf5", "total_episodes": len(episodes),
-                "env_spec": json.dumps({"id": TASK, "max_episode_steps": 1000})}
-    (folder / "data" / "metadata.json").write_text(json.dumps(metadata))
-    return folder
-
-
-def minari_episode(steps: int, seed: int, terminated: bool = False, truncated: bool = False) -> dict:
-    rng = np.random.default_rng(seed)
-    ends = np.zeros(steps, dtype=bool)
-    return {
-        "observations": rng.standard_normal((steps + 1, 11)),
-        "actions": rng.uniform(-1, 1, (steps, 3)),
-        "rewards": rng.uniform(0, 1, steps),
-        "terminations": np.concatenate([ends[:-1], [terminated]]) if steps else ends,
-        "truncations": np.concatenate([ends[:-1], [truncated]]) if steps else ends,
-    }
-
-
-def test_convert_minari(tmp_path: Path, capsys):
-    episodes = [minari_episode(5, 0, terminated=True), minari_episode(6, 1, truncated=True), minari_episode(4, 2)]
-    source = write_minari(tmp_path / "hopper-test-v0", episodes)
-    code, _ = run_cli(["convert", "--source", str(source)] + output_args(tmp_path / "ds"), capsys)
-    assert code == 0
-    data = frames(tmp_path / "ds")
-    assert np.bincount(data["episode_index"]).tolist() == [5, 6, 4]
-    expected_obs = np.concatenate([e["observations"][:-1] for e in episodes]).astype(np.float32)
-    np.testing.assert_array_equal(data["observation.state"], expected_obs)
-    np.testing.assert_array_equal(data["action"], np.concatenate([e["actions"] for e in episodes]).astype(np.float32))
-    assert np.flatnonzero(data["next.done"]).tolist() == [4]
-    assert np.flatnonzero(data["next.truncated"]).tolist() == [10, 14]
-    source_info = read_sd2ail_metadata(tmp_path / "ds")["source"]
-    assert source_info["type"] == "minari" and source_info["env_id"] == TASK
-    assert source_info["dataset_id"] == "mujoco/hopper/test-v0"
 
 
 def tiny_sac_checkpoint(path: Path) -> Path:

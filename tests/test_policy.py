@@ -1,6 +1,4 @@
-"""The sd2ail policy: confidences, reward, PEDR, synthesis, losses, gradient isolation, save/load, variants."""
-
-import math
+"""The sd2ail policy: SAC losses, gradient isolation, metrics, save/load, variants, bad datasets and checkpoints."""
 
 import numpy as np
 import pytest
@@ -11,11 +9,7 @@ from lerobot.policies.factory import make_policy
 from safetensors.torch import load_file, save_file
 
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
-from lerobot_sd2ail.diffusion import GaussianDiffusion, Mish
-from lerobot_sd2ail.discriminator import bce, discriminator_loss, surrogate_reward
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.pedr import PrioritizedBuffer, SumTree
-from lerobot_sd2ail.pseudo_experts import synthesize
 
 
 def make(hopper_demos, **overrides) -> SD2AILPolicy:
@@ -36,153 +30,6 @@ def train_steps(policy: SD2AILPolicy, n: int) -> tuple[torch.Tensor, dict]:
         optimizer.step()
         policy.update()
     return loss, metrics
-
-
-def test_mish_matches_torch():
-    x = torch.cat([torch.randn(1000) * 5, torch.tensor([-1000.0, -80.0, 80.0, 1000.0])]).requires_grad_()
-    ours = Mish()(x)
-    (g_ours,) = torch.autograd.grad(ours.sum(), x)
-    ref = torch.nn.functional.mish(x)
-    (g_ref,) = torch.autograd.grad(ref.sum(), x)
-    assert torch.allclose(ours, ref, atol=1e-5) and torch.allclose(g_ours, g_ref, atol=1e-5)
-    with torch.no_grad():
-        assert torch.allclose(Mish()(x), ref, atol=1e-5)
-
-
-def test_mish_second_derivative_matches_torch():
-    """The gradient penalty differentiates through Mish's backward (create_graph): second derivatives must be exact."""
-    x = torch.cat([torch.randn(1000) * 5, torch.tensor([-1000.0, -80.0, 80.0, 1000.0])]).requires_grad_()
-    second = []
-    for mish in (Mish(), torch.nn.functional.mish):
-        (g,) = torch.autograd.grad(mish(x).sum(), x, create_graph=True)
-        second.append(torch.autograd.grad(g.sum(), x)[0])
-    ref_finite = torch.isfinite(second[1])  # torch's own is NaN at x = 1000
-    assert torch.isfinite(second[0]).all() and ref_finite.sum() >= 1003
-    assert torch.allclose(second[0][ref_finite], second[1][ref_finite], atol=1e-5)
-    x64 = torch.randn(20, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradgradcheck(Mish(), (x64,))
-
-
-def test_confidences_against_direct_computation():
-    torch.manual_seed(0)
-    diff = GaussianDiffusion(5, slice(3, 5), steps=4, hidden_dim=16)
-    x0 = torch.randn(7, 5)
-    abar = torch.cumprod(1 - torch.linspace(1e-4, 2e-2, 4, dtype=torch.float64), 0).float()
-    torch.manual_seed(1)
-    d_train = diff.train_confidence(x0)
-    torch.manual_seed(1)
-    t = torch.randint(0, 4, (7,))
-    eps = torch.randn_like(x0)
-    x_t = abar[t, None].sqrt() * x0 + (1 - abar[t, None]).sqrt() * eps
-    expected = torch.exp(-((diff.eps_model(x_t, t) - eps) ** 2).mean(-1))  # D = exp(-mean_j (eps_hat - eps)^2)
-    assert torch.allclose(d_train, expected, atol=1e-6)
-
-    torch.manual_seed(2)
-    d_all = diff.confidence(x0)
-    torch.manual_seed(2)
-    eps_all = torch.randn(4 * 7, 5).view(4, 7, 5)
-    per_t = []
-    for step in range(4):
-        tt = torch.full((7,), step)
-        xt = abar[step].sqrt() * x0 + (1 - abar[step]).sqrt() * eps_all[step]
-        per_t.append(torch.exp(-((diff.eps_model(xt, tt) - eps_all[step]) ** 2)).mean(-1))
-    assert torch.allclose(d_all, torch.stack(per_t).mean(0), atol=1e-6)  # (1/T) sum_t exp(-L(s,a,t))
-
-
-def test_reward_is_finite_at_the_extremes():
-    d = torch.tensor([0.0, 1e-12, 0.3, 1 - 1e-12, 1.0])
-    r = surrogate_reward(d, eps=1e-6)
-    assert torch.isfinite(r).all()
-    top = 1.0 - float(np.float32(1.0 - 1e-6))  # the clamp happens in float32
-    assert r[0] == pytest.approx(-math.log(1 - 1e-6), rel=1e-4) and r[-1] == pytest.approx(-math.log(top), rel=1e-6)
-    assert r[2] == pytest.approx(-math.log(0.7), rel=1e-6)
-    assert (r.diff() >= 0).all()
-
-
-def test_sum_tree_against_naive():
-    gen = torch.Generator().manual_seed(0)
-    tree, naive = SumTree(37), torch.zeros(37, dtype=torch.float64)
-    for _ in range(20):
-        idx = torch.randint(0, 37, (9,), generator=gen)
-        val = torch.rand(9, generator=gen, dtype=torch.float64)
-        tree.update(idx, val)
-        for i, v in zip(idx.tolist(), val.tolist(), strict=True):  # last write wins, as in the tree
-            naive[i] = v
-        assert tree.total == pytest.approx(float(naive.sum()))
-    mass = torch.rand(200, generator=gen, dtype=torch.float64) * float(naive.sum())
-    expected = torch.searchsorted(naive.cumsum(0), mass, right=True)
-    assert torch.equal(tree.find(mass), expected)
-
-
-def test_pedr_probabilities_weights_and_priority_updates():
-    zeta, eps = 0.7, 0.01
-    buf = PrioritizedBuffer(8, 2, zeta=zeta, priority_eps=eps)
-    buf.add(torch.arange(12.0).view(6, 2))
-    d = torch.tensor([0.1, 0.5, 0.9, 0.99, 1.3, 0.0])
-    buf.update_priorities(torch.arange(6), d)
-    p = ((1 - d).abs() + eps).clamp(max=1.0).double()  # p_i = min(|1 - D_i| + eps, 1)
-    P = p**zeta / (p**zeta).sum()  # P(i) = p^zeta / sum p^zeta
-    assert torch.allclose(buf.probabilities(torch.arange(6)), P)
-    eta = 0.55
-    w = (6 * P) ** -eta  # w_i = (N P(i))^-eta, normalised by the largest weight of the sampled batch
-    batch = torch.tensor([0, 1, 1, 4])  # without index 3, the buffer's largest weight
-    assert torch.allclose(buf.importance_weights(batch, eta).double(), w[batch] / w[batch].max(), atol=1e-6)
-    assert buf.importance_weights(batch, eta).max() == 1.0 and w[batch].max() < w.max()
-
-
-def test_pedr_sampling_frequencies_match_probabilities():
-    torch.manual_seed(0)
-    buf = PrioritizedBuffer(16, 1, zeta=0.7, priority_eps=0.01)
-    buf.add(torch.zeros(10, 1))
-    buf.update_priorities(torch.arange(10), torch.linspace(0.0, 0.95, 10))
-    counts = torch.zeros(10)
-    draws = 0
-    for _ in range(400):
-        idx, _, _ = buf.sample(50, eta=0.4)
-        counts += torch.bincount(idx, minlength=10)
-        draws += 50
-    expected = buf.probabilities(torch.arange(10)).float() * draws
-    chi2 = float(((counts - expected) ** 2 / expected).sum())
-    assert chi2 < 27.9  # chi-square, 9 dof, p = 0.001
-
-
-def test_uniform_mode_and_fifo():
-    buf = PrioritizedBuffer(4, 1, zeta=0.7, priority_eps=0.01, prioritized=False)
-    buf.add(torch.arange(6.0).view(6, 1))
-    assert len(buf) == 4 and sorted(buf.data.view(-1).tolist()) == [2.0, 3.0, 4.0, 5.0]
-    _, _, w = buf.sample(5, eta=0.4)
-    assert torch.equal(w, torch.ones(5))
-
-
-def test_generator_shapes_bounds_and_filter():
-    torch.manual_seed(0)
-    from lerobot_sd2ail.discriminator import DiffusionDiscriminator
-
-    disc = DiffusionDiscriminator(4, 2, steps=5, hidden_dim=16)
-    real = torch.randn(10, 6)
-    syn = synthesize(disc, 300, real, tau_conf=1.0)
-    assert syn.samples.shape == (300, 6) and syn.confidence.shape == (300,)
-    assert syn.samples[:, 4:].abs().max() <= 1.0  # action dims of x_0 clamped to [-1, 1]
-    assert syn.samples[:, :4].abs().max() > 1.0  # state dims are not
-    assert torch.equal(syn.admitted, syn.confidence > syn.tau_conf)
-    assert torch.equal(syn.pseudo_experts, syn.samples[syn.confidence > syn.tau_conf])
-    assert 0 < syn.admitted.sum() < 300
-    assert synthesize(disc, 50, None, tau_conf=1.0).admitted.sum() == 0  # tau = 1 before any real batch
-
-
-def test_discriminator_loss_by_hand():
-    d_e, w_e = torch.tensor([0.9, 0.6]), torch.tensor([1.0, 0.5])
-    d_a = torch.tensor([0.2, 0.7, 0.1])
-    d_p, w_p = torch.tensor([0.8]), torch.tensor([0.25])
-    loss, terms = discriminator_loss(d_e, w_e, d_a, d_p, w_p, eps=1e-6)
-    expert = (-math.log(0.9) * 1.0 - math.log(0.6) * 0.5) / 2
-    agent = -(math.log(0.8) + math.log(0.3) + math.log(0.9)) / 3
-    pseudo = -math.log(0.8) * 0.25
-    assert terms["loss_d_expert"].item() == pytest.approx(expert, rel=1e-5)
-    assert terms["loss_d_agent"].item() == pytest.approx(agent, rel=1e-5)
-    assert terms["loss_d_pseudo"].item() == pytest.approx(pseudo, rel=1e-5)
-    assert loss.item() == pytest.approx(expert + agent + pseudo, rel=1e-5)
-    assert bce(torch.tensor([0.0]), 1.0, 1e-6).isfinite().all()
 
 
 def test_sac_losses_by_hand(hopper_demos):
@@ -342,61 +189,6 @@ def test_image_only_dataset_is_a_clear_error():
     )
     with pytest.raises(ValueError, match=r"needs a state observation 'observation.state'.*image-only"):
         SD2AILPolicy(config)
-
-
-def test_noise_predictor_time_table_equals_the_concatenated_input():
-    torch.manual_seed(0)
-    diff = GaussianDiffusion(5, slice(3, 5), steps=6, hidden_dim=16)
-    model, x, t = diff.eps_model, torch.randn(9, 5), torch.randint(0, 6, (9,))
-    naive = model.mid(torch.cat([x, model.time_mlp(t)], dim=-1))  # eps_phi([x_t; temb(t)])
-    ours = model(x, t)
-    assert torch.allclose(ours, naive, atol=1e-6)
-    params = list(model.parameters())
-    for g_ours, g_naive in zip(torch.autograd.grad(ours.square().sum(), params),
-                               torch.autograd.grad(naive.square().sum(), params), strict=True):
-        assert torch.allclose(g_ours, g_naive, atol=1e-5)  # the same gradients reach every parameter
-    assert torch.allclose(model(x, 4), model.mid(torch.cat([x, model.time_mlp(torch.full((9,), 4))], -1)), atol=1e-6)
-
-
-def test_reverse_sampling_adds_the_posterior_variance():
-    """With eps_phi = 0 the sampler is linear-Gaussian: x_{t-1} = g_t x_t + sigma_t z, g_t = c_t + c_0 / sqrt(abar_t),
-    so x_0 - (prod g) x_T has variance sum_t sigma_t^2 prod_{s<t} g_s^2 with sigma_t^2 = beta~_t."""
-    diff = GaussianDiffusion(4, slice(3, 4), steps=10, hidden_dim=8)
-    torch.nn.init.zeros_(diff.eps_model.mid[-1].weight)
-    torch.nn.init.zeros_(diff.eps_model.mid[-1].bias)
-    betas = torch.linspace(1e-4, 2e-2, 10, dtype=torch.float64)
-    abar = torch.cumprod(1 - betas, 0)
-    abar_prev = torch.cat([torch.ones(1, dtype=torch.float64), abar[:-1]])
-    gain = (1 - abar_prev) * (1 - betas).sqrt() / (1 - abar) + betas * abar_prev.sqrt() / (1 - abar) / abar.sqrt()
-
-    def noise_variance(sigma2: torch.Tensor) -> float:
-        return float(sum(sigma2[t] * gain[:t].prod() ** 2 for t in range(1, 10)))
-
-    expected = noise_variance(betas * (1 - abar_prev) / (1 - abar))
-    n = 200_000
-    torch.manual_seed(0)
-    x_T = torch.randn(n, 4)  # the sampler's first draw
-    torch.manual_seed(0)
-    with torch.no_grad():
-        x_0 = diff.sample(n)
-    residual = (x_0 - gain.prod().float() * x_T)[:, :3]  # the state dims (the action dim is clamped)
-    assert torch.allclose(residual.var(dim=0), torch.full((3,), expected, dtype=torch.float32), rtol=0.02)
-    assert noise_variance(betas) > 1.2 * expected  # sigma_t^2 = beta_t would fail the check above
-
-
-def test_bf16_inference_matches_float32_within_estimator_noise():
-    torch.manual_seed(0)
-    diff = GaussianDiffusion(14, slice(11, 14), steps=10, hidden_dim=64)
-    x0 = torch.randn(256, 14)
-    with torch.no_grad():
-        torch.manual_seed(1)
-        d32 = diff.confidence(x0)
-        diff.inference_dtype = torch.bfloat16
-        torch.manual_seed(1)
-        d16 = diff.confidence(x0)
-        samples = diff.sample(64)
-    assert d16.dtype == torch.float32 and 0 < (d16 - d32).abs().max() < 5e-3  # bf16 did run, and barely moved D
-    assert samples.dtype == torch.float32 and samples[:, 11:].abs().max() <= 3.0
 
 
 def test_corrupted_or_mismatched_checkpoints_fail_clearly(hopper_demos, tmp_path):
