@@ -3,7 +3,6 @@ lerobot-sd2ail processes, against the in-memory Hub of tests/hub_emulator.py. Ch
 synthetic pseudo-expert datasets out and back in, and the failures a user meets (unknown repo, no token, a server that
 dies mid-upload). Each download goes to a fresh, empty Hugging Face cache."""
 
-import contextlib
 import json
 import os
 import re
@@ -13,20 +12,16 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 import torch
 from conftest import DEMO_REPO_ID, NETGUARD_LOG
 from hub_emulator import TOKEN, HubEmulator, Repo
-from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-from lerobot.policies.factory import make_policy
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from safetensors.torch import load_file, save_file
 from test_train import TINY
 
-from lerobot_sd2ail import synthetic
 from lerobot_sd2ail.cli import main
-from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
-from lerobot_sd2ail.datasets import DatasetValidationError, load_expert_arrays
+from lerobot_sd2ail.datasets import load_expert_arrays
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 from lerobot_sd2ail.synthetic import (
     UNKNOWN_STEP,
@@ -323,20 +318,6 @@ def test_missing_token_is_a_clear_error_and_keeps_the_dataset(pushed, hub, tmp_p
     assert len(read_pseudo_expert_dataset(root, "Hopper-v5")) == 20 and hub.repo("dataset", "user/no-token") is None
 
 
-def test_seed_dataset_is_validated_against_the_task(hopper_demos, tmp_path):
-    rng = np.random.default_rng(0)
-    walker = PseudoExperts(rng.normal(size=(8, 17)).astype(np.float32), rng.uniform(-1, 1, (8, 6)).astype(np.float32),
-                           np.full(8, 0.5, np.float32), np.zeros(8, np.int64))
-    provenance = {"generated_by": "a test", "source": "random numbers"}
-    write_pseudo_expert_dataset(walker, "local/walker", tmp_path / "walker", "Walker2d-v5", {}, provenance)
-    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
-    for seed, message in ((tmp_path / "walker", "observation.state has dim 17 but Hopper-v5 observations have dim 11"),
-                          (hopper_demos, "is not an SD2AIL pseudo-expert dataset")):
-        config = SD2AILConfig(device="cpu", env_task="Hopper-v5", pseudo_seed_dataset=str(seed))
-        with pytest.raises(DatasetValidationError, match=message):
-            make_policy(config, ds_meta=meta)
-
-
 def test_the_network_guard_blocks_and_reports_non_local_hosts():
     before = os.path.getsize(NETGUARD_LOG)
     try:
@@ -354,28 +335,6 @@ def test_the_network_guard_blocks_and_reports_non_local_hosts():
     finally:
         with open(NETGUARD_LOG, "r+") as f:
             f.truncate(before)  # these attempts were on purpose: the per-test check must not fail this test
-
-
-def test_state_only_writes_give_the_files_of_lerobots_own_writer(tmp_path, monkeypatch):
-    rng = np.random.default_rng(1)
-    data = PseudoExperts(rng.normal(size=(1200, 11)).astype(np.float32), rng.uniform(-1, 1, (1200, 3)).astype(
-        np.float32), rng.uniform(0.5, 1, 1200).astype(np.float32), rng.integers(0, 99, 1200))
-    monkeypatch.setattr(synthetic, "FRAMES_PER_EPISODE", 500)  # three storage episodes
-    provenance = {"generated_by": "a test", "source": "random numbers"}
-    write_pseudo_expert_dataset(data, "local/fast", tmp_path / "fast", "Hopper-v5", {}, provenance)
-    monkeypatch.setattr(synthetic, "state_only_writes", contextlib.nullcontext)  # LeRobot's per-frame embed_images
-    write_pseudo_expert_dataset(data, "local/fast", tmp_path / "stock", "Hopper-v5", {}, provenance)
-    fast, stock = local_files(tmp_path / "fast"), local_files(tmp_path / "stock")
-    parquet = "data/chunk-000/file-000.parquet"
-    assert fast.keys() == stock.keys() and all(fast[k] == stock[k] for k in fast if k != parquet)
-    tables = [pq.read_table(tmp_path / name / parquet) for name in ("fast", "stock")]
-    assert tables[0].equals(tables[1]) and tables[0].schema.remove_metadata() == tables[1].schema.remove_metadata()
-    info = [json.loads(t.schema.metadata[b"huggingface"]) for t in tables]
-    assert "fingerprint" not in info[0] and info[0]["info"] == info[1]["info"]  # stock adds a random cache fingerprint
-    assert LeRobotDataset("local/fast", root=tmp_path / "fast").meta.total_episodes == 3
-    loaded = read_pseudo_expert_dataset(tmp_path / "fast", "Hopper-v5")
-    for field in ("observations", "actions", "confidence", "generated_at_step"):
-        np.testing.assert_array_equal(getattr(loaded, field), getattr(data, field))
 
 
 LIVE_REPO = os.environ.get("SD2AIL_LIVE_HUB_REPO")  # opt-in: a dataset repo id this test creates, checks and deletes

@@ -1,12 +1,22 @@
-"""Pseudo-expert datasets are validated before anything is written."""
+"""Pseudo-expert datasets on disk: validated before anything is written, written like LeRobot's own writer, checked
+against the task when they seed a run."""
 
+import contextlib
+import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
+from conftest import DEMO_REPO_ID
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import make_policy
+from test_hub import local_files
 
+from lerobot_sd2ail import synthetic
+from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.datasets import DatasetValidationError
-from lerobot_sd2ail.synthetic import PseudoExperts, write_pseudo_expert_dataset
+from lerobot_sd2ail.synthetic import PseudoExperts, read_pseudo_expert_dataset, write_pseudo_expert_dataset
 
 
 @pytest.mark.parametrize("change, message", [
@@ -24,3 +34,39 @@ def test_bad_pseudo_experts_are_refused_before_anything_is_written(tmp_path: Pat
     with pytest.raises(DatasetValidationError, match=message):
         write_pseudo_expert_dataset(data, "local/bad", tmp_path / "bad", "Hopper-v5", {}, {"generated_by": "a test"})
     assert not (tmp_path / "bad").exists()
+
+
+def test_seed_dataset_is_validated_against_the_task(hopper_demos, tmp_path):
+    rng = np.random.default_rng(0)
+    walker = PseudoExperts(rng.normal(size=(8, 17)).astype(np.float32), rng.uniform(-1, 1, (8, 6)).astype(np.float32),
+                           np.full(8, 0.5, np.float32), np.zeros(8, np.int64))
+    provenance = {"generated_by": "a test", "source": "random numbers"}
+    write_pseudo_expert_dataset(walker, "local/walker", tmp_path / "walker", "Walker2d-v5", {}, provenance)
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    for seed, message in ((tmp_path / "walker", "observation.state has dim 17 but Hopper-v5 observations have dim 11"),
+                          (hopper_demos, "is not an SD2AIL pseudo-expert dataset")):
+        config = SD2AILConfig(device="cpu", env_task="Hopper-v5", pseudo_seed_dataset=str(seed))
+        with pytest.raises(DatasetValidationError, match=message):
+            make_policy(config, ds_meta=meta)
+
+
+def test_state_only_writes_give_the_files_of_lerobots_own_writer(tmp_path, monkeypatch):
+    rng = np.random.default_rng(1)
+    data = PseudoExperts(rng.normal(size=(1200, 11)).astype(np.float32), rng.uniform(-1, 1, (1200, 3)).astype(
+        np.float32), rng.uniform(0.5, 1, 1200).astype(np.float32), rng.integers(0, 99, 1200))
+    monkeypatch.setattr(synthetic, "FRAMES_PER_EPISODE", 500)  # three storage episodes
+    provenance = {"generated_by": "a test", "source": "random numbers"}
+    write_pseudo_expert_dataset(data, "local/fast", tmp_path / "fast", "Hopper-v5", {}, provenance)
+    monkeypatch.setattr(synthetic, "state_only_writes", contextlib.nullcontext)  # LeRobot's per-frame embed_images
+    write_pseudo_expert_dataset(data, "local/fast", tmp_path / "stock", "Hopper-v5", {}, provenance)
+    fast, stock = local_files(tmp_path / "fast"), local_files(tmp_path / "stock")
+    parquet = "data/chunk-000/file-000.parquet"
+    assert fast.keys() == stock.keys() and all(fast[k] == stock[k] for k in fast if k != parquet)
+    tables = [pq.read_table(tmp_path / name / parquet) for name in ("fast", "stock")]
+    assert tables[0].equals(tables[1]) and tables[0].schema.remove_metadata() == tables[1].schema.remove_metadata()
+    info = [json.loads(t.schema.metadata[b"huggingface"]) for t in tables]
+    assert "fingerprint" not in info[0] and info[0]["info"] == info[1]["info"]  # stock adds a random cache fingerprint
+    assert LeRobotDataset("local/fast", root=tmp_path / "fast").meta.total_episodes == 3
+    loaded = read_pseudo_expert_dataset(tmp_path / "fast", "Hopper-v5")
+    for field in ("observations", "actions", "confidence", "generated_at_step"):
+        np.testing.assert_array_equal(getattr(loaded, field), getattr(data, field))
