@@ -18,7 +18,6 @@ BUNDLED = [  # (task, expert checkpoint, demonstrations, the issue's target retu
     ("HalfCheetah-v5", "experts/halfcheetah", "halfcheetah_expert", 4500.0),
     ("Ant-v5", "experts/ant", "ant_expert", 3500.0),
 ]
-BELOW_TARGET = {"Ant-v5"}  # interim expert of a run still training: eval 3699.7 but demonstrations 3310.6 (README)
 REPLAY_STEPS = 200
 
 
@@ -38,8 +37,7 @@ def test_bundled_demos_replay_from_the_bundled_expert(task: str, expert: str, de
     returns = np.asarray(meta["episode_returns"])
     checked = json.loads((DATA / expert / "expert.json").read_text())
     assert checked["task"] == task
-    met = bool(returns.mean() >= target and checked["eval"]["mean"] >= target)
-    assert met == (task not in BELOW_TARGET), f"{task}: the target {target} is {'met' if met else 'not met'}"
+    assert returns.mean() >= target and checked["eval"]["mean"] >= target, f"{task}: below the target {target}"
 
     policy = load_policy(str(DATA / expert), task, deterministic=True)
     env = make_task_env(task)
