@@ -116,7 +116,7 @@ def checkpoint_summary(policy: SD2AILPolicy) -> dict[str, Any]:
     """Task, variant, steps, expert data and tau of the run, as stored in SUMMARY_FILE."""
     cfg, run, ctx, meta = policy.config, policy._run, policy._context, policy._dataset_meta
     summary: dict[str, Any] = {"task": cfg.env_task, "task_kwargs": cfg.env_task_kwargs,
-                               "variant": policy.config.variant, "switches": {k: getattr(cfg, k) for k in SWITCHES}}
+                               "variant": cfg.variant, "switches": {k: getattr(cfg, k) for k in SWITCHES}}
     if run is None:
         return summary
     episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
@@ -207,7 +207,7 @@ def render_model_card(policy: SD2AILPolicy, dataset_repo_id: str | None, license
     )
     template = files("lerobot_sd2ail").joinpath("hub_cards", "model_card.md").read_text(encoding="utf-8")
     return ModelCard.from_template(
-        card_data, template_str=template, repo_id=cfg.repo_id, task=cfg.env_task, variant=policy.config.variant,
+        card_data, template_str=template, repo_id=cfg.repo_id, task=cfg.env_task, variant=cfg.variant,
         task_kwargs=f" with `{cfg.env_task_kwargs}`" if cfg.env_task_kwargs else "",
         dataset_repo_id=dataset_repo_id,
         expert=(f"{expert['trajectories']} trajector{'y' if expert['trajectories'] == 1 else 'ies'} "

@@ -31,6 +31,11 @@ from hub_emulator import HubEmulator  # noqa: E402
 DEMO_REPO_ID = "test/hopper_demos"
 
 
+def local_files(root: Path) -> dict[str, bytes]:
+    """Every file under `root`, by relative path, with its bytes."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
 @pytest.fixture(autouse=True)
 def no_internet() -> Iterator[None]:
     """Fail the test if it, or any process it started, tried to resolve or reach a non-loopback address."""

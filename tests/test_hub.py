@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import DEMO_REPO_ID, NETGUARD_LOG
+from conftest import DEMO_REPO_ID, NETGUARD_LOG, local_files
 from hub_emulator import TOKEN, HubEmulator, Repo
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from safetensors.torch import load_file, save_file
@@ -51,10 +51,6 @@ def run(args: list, env: dict[str, str], check: bool = True) -> subprocess.Compl
     if check and out.returncode != 0:
         raise AssertionError(out.stdout[-3000:] + out.stderr[-5000:])
     return out
-
-
-def local_files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
 
 
 def error_line(result: subprocess.CompletedProcess) -> str:

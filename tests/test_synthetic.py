@@ -8,10 +8,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import DEMO_REPO_ID
+from conftest import DEMO_REPO_ID, local_files
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
-from test_hub import local_files
 
 from lerobot_sd2ail import synthetic
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
