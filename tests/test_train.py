@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import DEMO_REPO_ID
+from conftest import DEMO_REPO_ID, local_files
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from safetensors.torch import load_file, save_file
 
@@ -253,11 +253,11 @@ def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(tr
     tensors = load_file(str(state))
     tamper(tensors)
     save_file(tensors, str(state))
-    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    before = local_files(run)
     config = run / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     out = train([f"--config_path={config}", "--resume=true", "--steps=220", f"--output_dir={run}"], check=False)
     assert out.returncode != 0 and message in out.stdout + out.stderr, (out.stdout + out.stderr)[-3000:]
-    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    assert local_files(run) == before
 
 
 @pytest.mark.parametrize("text, complete", [('{"step": 5}', True), ('{"step": 4}', False), ("{}", False),
