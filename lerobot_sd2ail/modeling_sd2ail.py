@@ -37,11 +37,6 @@ from lerobot_sd2ail.replay import AgentReplay
 from lerobot_sd2ail.sac import SAC
 
 
-def _fmt(value: float) -> str:
-    """Counters exactly, everything else to 4 significant digits."""
-    return str(value) if isinstance(value, int) else f"{value:.4g}"
-
-
 class SD2AILPolicy(PreTrainedPolicy):
     """SD2AIL (Li et al., 2025): adversarial imitation with a diffusion discriminator, pseudo-experts and PEDR."""
 
@@ -91,15 +86,19 @@ class SD2AILPolicy(PreTrainedPolicy):
         self._run: OnlineRun | None = None
         self._analysis = TrainingAnalysis()
         self._pseudo_seed = None
-        resuming = self._context is not None and self._context.resume_dir is not None  # the buffer comes back whole
         if dataset_meta is not None and config.pseudo_seed_dataset:
-            if resuming:
+            if self._resuming:
                 logging.info("sd2ail: resuming, so the pseudo-expert buffer comes from the checkpoint; "
                              "pseudo_seed_dataset=%s is not read", config.pseudo_seed_dataset)
             else:  # validated before training
                 from lerobot_sd2ail.synthetic import load_pseudo_seed
 
                 self._pseudo_seed = load_pseudo_seed(self)
+
+    @property
+    def _resuming(self) -> bool:
+        """In `lerobot-train --resume=true`: stats, buffers, pseudo-experts and env state come from the checkpoint."""
+        return self._context is not None and self._context.resume_dir is not None
 
     def _inference_dtype(self) -> torch.dtype | None:
         """bfloat16 for the no-grad diffusion passes when asked, or on 'auto' where the device has native bf16."""
@@ -283,7 +282,7 @@ class SD2AILPolicy(PreTrainedPolicy):
             raise ValueError("sd2ail training needs the expert dataset's metadata (make_policy(..., ds_meta=...))")
         episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
         arrays = load_expert_arrays(meta.repo_id, meta.root, episodes, cfg.env_task, cfg.env_task_kwargs)
-        if cfg.normalize_observations and (ctx is None or ctx.resume_dir is None):  # resume: the checkpoint's stay
+        if cfg.normalize_observations and not self._resuming:
             self._fit_obs_normalisation(arrays.observations)
         obs = self.normalize_obs(torch.from_numpy(arrays.observations).to(self.obs_mean))
         act = self.from_env_action(torch.from_numpy(arrays.actions).to(self.obs_mean))
@@ -313,7 +312,7 @@ class SD2AILPolicy(PreTrainedPolicy):
             "sd2ail: %d expert trajectories (%d frames) of %s; variant: %s",
             len(trajectories), x.shape[0], cfg.env_task, cfg.variant,
         )
-        if ctx is not None and ctx.resume_dir is not None:
+        if self._resuming:
             resume_run(run, ctx.resume_dir / STATE_DIR)
             logging.info("sd2ail: resumed buffers and env state from %s", ctx.resume_dir / STATE_DIR)
         run.log_clock = (time.perf_counter(), run.collector.env_steps if online else run.updates)  # the rate's origin
@@ -335,12 +334,8 @@ class SD2AILPolicy(PreTrainedPolicy):
 
         `rewards`: (surrogate, env) reward of the update's agent batch, for reward_env_corr.
         """
-        if run.collector is not None:
-            metrics.update(
-                env_steps=run.collector.env_steps,
-                episodes=run.collector.episodes,
-                train_episode_return=run.collector.last_return,
-            )
+        if (c := run.collector) is not None:
+            metrics.update(env_steps=c.env_steps, episodes=c.episodes, train_episode_return=c.last_return)
         if run.pseudo is not None:
             metrics.update(tau=run.tau_conf, pseudo_buffer=len(run.pseudo), pseudo_admitted=run.admitted)
             metrics["pseudo_admission_rate"] = run.admitted / self.config.num_generated_per_update
@@ -351,7 +346,8 @@ class SD2AILPolicy(PreTrainedPolicy):
             run.log_clock = (now, steps)
             metrics["env_steps_per_s"] = rate
             metrics.update(self._analysis.metrics(self, run, rewards))
-            logging.info("sd2ail %s", " ".join(f"{k}={_fmt(v)}" for k, v in sorted(metrics.items())))
+            line = " ".join(f"{k}={v if isinstance(v, int) else f'{v:.4g}'}" for k, v in sorted(metrics.items()))
+            logging.info("sd2ail %s", line)  # counters exactly, everything else to 4 significant digits
         return metrics
 
     @classmethod
