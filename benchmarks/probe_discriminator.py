@@ -6,7 +6,8 @@ states paired with the policy's own deterministic actions, and one deterministic
 replay buffer beside the checkpoint (``../sd2ail_state``) it adds, per tenth of the buffer in storage order (collection
 order until the ring buffer wraps at its capacity, 1M by default), the mean
 D, env reward and share of healthy states (the env's own z/angle/state ranges on the observation: Hopper, Walker2d,
-Ant).
+Ant). With a diffusion discriminator it also probes synthesis: fresh reverse-diffusion candidates and (if saved) the
+pseudo-expert buffer against tau = mean all-T D of the expert episode, the admission rule of a run's updates.
 
 usage: python benchmarks/probe_discriminator.py --checkpoint RUN/checkpoints/150000/pretrained_model \
            --dataset data/hopper_expert --episode 0 --out probe.json
@@ -21,7 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import load_file
+from torch import Tensor
 
+from lerobot_sd2ail.analysis import frechet_distance
 from lerobot_sd2ail.datasets import load_expert_arrays
 from lerobot_sd2ail.envs import make_task_env
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
@@ -83,6 +86,45 @@ def replay_by_tenth(policy: SD2AILPolicy, buffers: Path, per_tenth: int = 2000) 
     return {"transitions": len(obs), **out}
 
 
+def quantiles(values: Tensor) -> dict[str, float]:
+    """Mean and the 0.5 / 0.9 / 0.99 / 1.0 quantiles."""
+    q = torch.quantile(values.double(), torch.tensor([0.5, 0.9, 0.99, 1.0], dtype=torch.float64)).tolist()
+    return {"mean": float(values.double().mean()), "q50": q[0], "q90": q[1], "q99": q[2], "max": q[3]}
+
+
+def synthesis(policy: SD2AILPolicy, x_expert: Tensor, d_expert: Tensor, buffers: Path | None, candidates: int) -> dict:
+    """Candidates' all-T D and admitted share (D > tau), the expert frames' share above tau, the pseudo buffer's; the
+    Frechet distances (model space) of candidates and buffer to the expert frames, and the share of clamped actions."""
+    tau_conf = float(d_expert.mean())  # as the run's tau, mean all-T D of real experts (its batch is PEDR-sampled)
+    x_candidates = policy.discriminator.diffusion.sample(candidates)
+    d_candidates = policy.discriminator.confidence(x_candidates)
+    obs_dim = policy.config.obs_dim
+
+    def clamped(x: Tensor) -> float:
+        return float((x[:, obs_dim:].abs() > 0.999).double().mean())  # sample() clamps actions to [-1, 1]
+
+    out = {
+        "tau": tau_conf,
+        "expert_share_above_tau": float((d_expert > tau_conf).double().mean()),
+        "candidates": {"count": candidates, "admitted_share": float((d_candidates > tau_conf).double().mean()),
+                       "d": quantiles(d_candidates), "fd_to_expert": frechet_distance(x_candidates, x_expert),
+                       "actions_clamped": clamped(x_candidates)},
+    }
+    tensors = load_file(buffers) if buffers is not None else {}
+    if "pseudo.data" in tensors:
+        x_pseudo = tensors["pseudo.data"]
+        d_now = policy.discriminator.confidence(x_pseudo)
+        info = tensors["pseudo.info"]  # (D when admitted, the lerobot-train step that generated it)
+        out["candidates"]["fd_to_pseudo_buffer"] = frechet_distance(x_candidates, x_pseudo)
+        out["pseudo_buffer"] = {
+            "count": len(d_now), "d_now": quantiles(d_now), "d_at_admission": quantiles(info[:, 0]),
+            "share_above_tau_now": float((d_now > tau_conf).double().mean()),
+            "generated_at_step": quantiles(info[:, 1]),
+            "fd_to_expert": frechet_distance(x_pseudo, x_expert), "actions_clamped": clamped(x_pseudo),
+        }
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory with a discriminator")
@@ -90,6 +132,7 @@ def main() -> None:
     p.add_argument("--episode", type=int, default=0, help="the imitated episode")
     p.add_argument("--seed", type=int, default=1000, help="seed of the rollout's env reset and of the D noise")
     p.add_argument("--segment", type=int, default=100, help="frames per reported segment")
+    p.add_argument("--candidates", type=int, default=2560, help="reverse-diffusion candidates for the synthesis probe")
     p.add_argument("--out", type=Path, required=True, help="JSON to write")
     args = p.parse_args()
 
@@ -128,9 +171,13 @@ def main() -> None:
         },
     }
     buffers = args.checkpoint.parent / STATE_DIR / STATE_TENSORS
-    if buffers.exists():
-        with torch.no_grad():
+    with torch.no_grad():
+        if buffers.exists():
             result["replay"] = replay_by_tenth(policy, buffers)
+        if policy.config.discriminator_type == "diffusion":  # last: the numbers above keep their noise draws
+            saved = buffers if buffers.exists() else None
+            x_expert = torch.cat([policy.normalize_obs(s), policy.from_env_action(torch.as_tensor(expert.actions))], -1)
+            result["synthesis"] = synthesis(policy, x_expert, torch.as_tensor(d_expert), saved, args.candidates)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     for name in ("expert", "expert_states_policy_actions", "rollout"):
         print(f"{name}: D mean {result[name]['d_mean']:.4f}; per {args.segment} frames:",
@@ -142,6 +189,19 @@ def main() -> None:
         for key in ("d", "env_reward", "healthy"):
             values = " ".join("–" if v is None else f"{v:.3f}" for v in replay[key])
             print(f"replay ({replay['transitions']} transitions) {key} per tenth: {values}")
+    if syn := result.get("synthesis"):
+        c = syn["candidates"]
+        d = c["d"]
+        print(f"synthesis: tau {syn['tau']:.4f} (expert frames above it: {syn['expert_share_above_tau']:.3f}); "
+              f"{c['count']} candidates: D mean {d['mean']:.4f}, q99 {d['q99']:.4f}, max {d['max']:.4f}, "
+              f"admitted {c['admitted_share']:.4f}; FD to expert {c['fd_to_expert']:.2f}, actions clamped "
+              f"{c['actions_clamped']:.3f}")
+        if pb := syn.get("pseudo_buffer"):
+            made = pb["generated_at_step"]
+            print(f"pseudo buffer ({pb['count']}): D now {pb['d_now']['mean']:.4f} "
+                  f"(above tau {pb['share_above_tau_now']:.3f}), at admission {pb['d_at_admission']['mean']:.4f}; "
+                  f"generated at step median {made['q50']:.0f}, max {made['max']:.0f}; FD to expert "
+                  f"{pb['fd_to_expert']:.2f}, candidates' FD to it {c['fd_to_pseudo_buffer']:.2f}")
 
 
 if __name__ == "__main__":

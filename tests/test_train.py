@@ -18,7 +18,8 @@ from conftest import DEMO_REPO_ID, local_files
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from safetensors.torch import load_file, save_file
 
-from lerobot_sd2ail.datasets import read_sd2ail_metadata
+from lerobot_sd2ail.analysis import frechet_distance
+from lerobot_sd2ail.datasets import load_expert_arrays, read_sd2ail_metadata
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 from lerobot_sd2ail.synthetic import PseudoExperts, write_pseudo_expert_dataset
 
@@ -109,11 +110,12 @@ def test_record_from_the_checkpoint(trained: Path, tmp_path: Path):
 
 
 def test_probe_discriminator_on_the_checkpoint(trained: Path, hopper_demos: Path, tmp_path: Path):
-    """benchmarks/probe_discriminator.py reads the checkpoint and its replay; 'healthy' is the env's own is_healthy."""
+    """benchmarks/probe_discriminator.py reads the checkpoint, its replay and pseudo buffer; 'healthy' is the env's own
+    is_healthy; the synthesis probe's tau is the expert frames' mean all-T D."""
     model = trained / "checkpoints" / "last" / "pretrained_model"
     out = subprocess.run(
-        [sys.executable, str(PROBE),
-         "--checkpoint", str(model), "--dataset", str(hopper_demos), "--out", str(tmp_path / "probe.json")],
+        [sys.executable, str(PROBE), "--checkpoint", str(model), "--dataset", str(hopper_demos),
+         "--candidates", "64", "--out", str(tmp_path / "probe.json")],
         env=ENV, capture_output=True, text=True, timeout=600,
     )
     assert out.returncode == 0, out.stderr[-4000:]
@@ -122,9 +124,26 @@ def test_probe_discriminator_on_the_checkpoint(trained: Path, hopper_demos: Path
     rollout, replay = probe["rollout"], probe["replay"]
     assert 1 <= rollout["length"] <= 1000 and len(rollout["d_segments"]) == -(-rollout["length"] // 100)
     assert replay["transitions"] == 200 and all(0 < d < 1 for d in replay["d"] + rollout["d_segments"])
-    obs = load_file(str(trained / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"))["agent.obs"]
+    state = load_file(str(trained / "checkpoints" / "last" / "sd2ail_state" / "buffers.safetensors"))
+    obs = state["agent.obs"]
     shares = [float(np.mean(h)) for h in np.array_split(hopper_is_healthy(obs.double().numpy()), 10)]
     assert replay["healthy"] == pytest.approx(shares)  # wiring: every row is used (20 a tenth); all healthy here
+    synthesis, info = probe["synthesis"], state["pseudo.info"].double()
+    assert synthesis["tau"] == pytest.approx(probe["expert"]["d_mean"])
+    assert synthesis["candidates"]["count"] == 64 and 0 <= synthesis["candidates"]["admitted_share"] <= 1
+    pseudo = synthesis["pseudo_buffer"]
+    assert pseudo["count"] == len(info) > 0
+    assert pseudo["d_at_admission"]["mean"] == pytest.approx(float(info[:, 0].mean()))
+    made = pseudo["generated_at_step"]
+    assert 50 <= made["q50"] <= made["max"] <= 200  # generated after the 50-step warm-up, within the 200-step run
+    policy = SD2AILPolicy.from_pretrained(model)
+    frames = load_expert_arrays(DEMO_REPO_ID, hopper_demos, [0], "Hopper-v5")
+    with torch.no_grad():
+        x_expert = torch.cat([policy.normalize_obs(torch.as_tensor(frames.observations)),
+                              policy.from_env_action(torch.as_tensor(frames.actions))], -1)
+    assert pseudo["fd_to_expert"] == pytest.approx(frechet_distance(state["pseudo.data"], x_expert))
+    clamped = (state["pseudo.data"][:, 11:].abs() > 0.999).double().mean()
+    assert pseudo["actions_clamped"] == pytest.approx(float(clamped))
 
     spec = importlib.util.spec_from_file_location("probe", PROBE)
     probe_module = importlib.util.module_from_spec(spec)
