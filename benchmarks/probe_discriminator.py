@@ -70,9 +70,10 @@ def healthy(task: str, task_kwargs: dict, obs: np.ndarray) -> np.ndarray | None:
     return ok
 
 
-def replay_by_tenth(policy: SD2AILPolicy, buffers: Path, per_tenth: int = 2000) -> dict[str, list[float] | None]:
+def replay_by_tenth(
+    policy: SD2AILPolicy, t: dict[str, Tensor], per_tenth: int = 2000
+) -> dict[str, list[float] | None]:
     """D, env reward and healthy share of the agent replay buffer, per tenth in collection order (sampled)."""
-    t = load_file(buffers)
     obs, action, reward = t["agent.obs"], t["agent.action"], t["agent.env_reward"]
     ok = healthy(policy.config.env_task, policy.config.env_task_kwargs, obs.numpy())
     rng = np.random.default_rng(0)
@@ -92,9 +93,11 @@ def quantiles(values: Tensor) -> dict[str, float]:
     return {"mean": float(values.double().mean()), "q50": q[0], "q90": q[1], "q99": q[2], "max": q[3]}
 
 
-def synthesis(policy: SD2AILPolicy, x_expert: Tensor, d_expert: Tensor, buffers: Path | None, candidates: int) -> dict:
+def synthesis(
+    policy: SD2AILPolicy, x_expert: Tensor, d_expert: Tensor, tensors: dict[str, Tensor], candidates: int
+) -> dict:
     """Candidates' all-T D and admitted share (D > tau), the expert frames' share above tau, the pseudo buffer's; the
-    Frechet distances (model space) of candidates and buffer to the expert frames, and the share of clamped actions."""
+    Fréchet distances (model space) of candidates and buffer to the expert frames, and the share of clamped actions."""
     tau_conf = float(d_expert.mean())  # as the run's tau, mean all-T D of real experts (its batch is PEDR-sampled)
     x_candidates = policy.discriminator.diffusion.sample(candidates)
     d_candidates = policy.discriminator.confidence(x_candidates)
@@ -110,8 +113,7 @@ def synthesis(policy: SD2AILPolicy, x_expert: Tensor, d_expert: Tensor, buffers:
                        "d": quantiles(d_candidates), "fd_to_expert": frechet_distance(x_candidates, x_expert),
                        "actions_clamped": clamped(x_candidates)},
     }
-    tensors = load_file(buffers) if buffers is not None else {}
-    if "pseudo.data" in tensors:
+    if len(tensors.get("pseudo.data", ())) > 0:  # saved with the checkpoint and not empty
         x_pseudo = tensors["pseudo.data"]
         d_now = policy.discriminator.confidence(x_pseudo)
         info = tensors["pseudo.info"]  # (D when admitted, the lerobot-train step that generated it)
@@ -130,11 +132,14 @@ def main() -> None:
     p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory with a discriminator")
     p.add_argument("--dataset", type=Path, required=True, help="the expert LeRobotDataset the run imitated")
     p.add_argument("--episode", type=int, default=0, help="the imitated episode")
-    p.add_argument("--seed", type=int, default=1000, help="seed of the rollout's env reset and of the D noise")
+    p.add_argument("--seed", type=int, default=1000,
+                   help="seed of the rollout's env reset, of the D noise and of the synthesis candidates")
     p.add_argument("--segment", type=int, default=100, help="frames per reported segment")
     p.add_argument("--candidates", type=int, default=2560, help="reverse-diffusion candidates for the synthesis probe")
     p.add_argument("--out", type=Path, required=True, help="JSON to write")
     args = p.parse_args()
+    if args.candidates < 2:
+        p.error("--candidates must be at least 2 (their Fréchet distance needs a covariance)")
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)  # the all-T D draws fresh noise
@@ -171,13 +176,13 @@ def main() -> None:
         },
     }
     buffers = args.checkpoint.parent / STATE_DIR / STATE_TENSORS
+    tensors = load_file(buffers) if buffers.exists() else {}
     with torch.no_grad():
-        if buffers.exists():
-            result["replay"] = replay_by_tenth(policy, buffers)
+        if tensors:
+            result["replay"] = replay_by_tenth(policy, tensors)
         if policy.config.discriminator_type == "diffusion":  # last: the numbers above keep their noise draws
-            saved = buffers if buffers.exists() else None
             x_expert = torch.cat([policy.normalize_obs(s), policy.from_env_action(torch.as_tensor(expert.actions))], -1)
-            result["synthesis"] = synthesis(policy, x_expert, torch.as_tensor(d_expert), saved, args.candidates)
+            result["synthesis"] = synthesis(policy, x_expert, torch.as_tensor(d_expert), tensors, args.candidates)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     for name in ("expert", "expert_states_policy_actions", "rollout"):
         print(f"{name}: D mean {result[name]['d_mean']:.4f}; per {args.segment} frames:",

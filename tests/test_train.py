@@ -129,25 +129,29 @@ def test_probe_discriminator_on_the_checkpoint(trained: Path, hopper_demos: Path
     shares = [float(np.mean(h)) for h in np.array_split(hopper_is_healthy(obs.double().numpy()), 10)]
     assert replay["healthy"] == pytest.approx(shares)  # wiring: every row is used (20 a tenth); all healthy here
     synthesis, info = probe["synthesis"], state["pseudo.info"].double()
-    assert synthesis["tau"] == pytest.approx(probe["expert"]["d_mean"])
-    assert synthesis["candidates"]["count"] == 64 and 0 <= synthesis["candidates"]["admitted_share"] <= 1
-    pseudo = synthesis["pseudo_buffer"]
+    tau, candidates, pseudo = synthesis["tau"], synthesis["candidates"], synthesis["pseudo_buffer"]
+    assert tau == pytest.approx(probe["expert"]["d_mean"])
+    d = candidates["d"]
+    assert 0 < d["q50"] <= d["q99"] <= d["max"] < 1 and (candidates["admitted_share"] > 0) == (d["max"] > tau)
+    assert (pseudo["share_above_tau_now"] > 0) == (pseudo["d_now"]["max"] > tau)
     assert pseudo["count"] == len(info) > 0
     assert pseudo["d_at_admission"]["mean"] == pytest.approx(float(info[:, 0].mean()))
     made = pseudo["generated_at_step"]
     assert 50 <= made["q50"] <= made["max"] <= 200  # generated after the 50-step warm-up, within the 200-step run
     policy = SD2AILPolicy.from_pretrained(model)
-    frames = load_expert_arrays(DEMO_REPO_ID, hopper_demos, [0], "Hopper-v5")
+    frames = load_expert_arrays(DEMO_REPO_ID, hopper_demos, [0], policy.config.env_task)
     with torch.no_grad():
         x_expert = torch.cat([policy.normalize_obs(torch.as_tensor(frames.observations)),
                               policy.from_env_action(torch.as_tensor(frames.actions))], -1)
     assert pseudo["fd_to_expert"] == pytest.approx(frechet_distance(state["pseudo.data"], x_expert))
-    clamped = (state["pseudo.data"][:, 11:].abs() > 0.999).double().mean()
+    clamped = (state["pseudo.data"][:, policy.config.obs_dim :].abs() > 0.999).double().mean()
     assert pseudo["actions_clamped"] == pytest.approx(float(clamped))
 
     spec = importlib.util.spec_from_file_location("probe", PROBE)
     probe_module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(probe_module)
+    expected = {"mean": 50.0, "q50": 50.0, "q90": 90.0, "q99": 99.0, "max": 100.0}
+    assert probe_module.quantiles(torch.arange(101.0)) == pytest.approx(expected)
     perturbed = np.repeat(obs[:1].double().numpy(), 4, axis=0)
     perturbed[1, 0], perturbed[2, 1], perturbed[3, 7] = 0.5, 0.3, 150.0  # z too low, torso tilted, state out of range
     healthy = probe_module.healthy("Hopper-v5", {}, perturbed)
