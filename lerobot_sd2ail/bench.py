@@ -2,7 +2,9 @@
 
 Layout of `--out`: `runs/<task>/traj<n>/<variant>[_T<t>]/seed<s>/` holds `run.json` (argv, status), `train.log` (every
 attempt's lerobot-train output, appended) and `train/` (lerobot-train's output_dir). Evaluations and analysis metrics
-are read back from `train.log`: lerobot-train reports evaluations only on its console (and wandb).
+are read back from `train.log`: lerobot-train reports evaluations only on its console (and wandb). `results.json` is
+the durable record: a run whose folder is gone (runs/ is large and usually not kept) keeps its record from there, and
+a finished one is not run again.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr",  # the p
                  "d_real", "d_agent", "d_pseudo", "tau", "pseudo_admission_rate")  # discriminator diagnostics
 OWN_FLAGS = ("--config_path", "--resume", "--output_dir", "--steps", "--eval_freq", "--save_freq", "--seed",
              "--dataset.")  # lerobot-train options the bench sets itself
-RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE = "run.json", "train.log", "train", ".lock"
+RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE, RESULTS_FILE = "run.json", "train.log", "train", ".lock", "results.json"
 RESUME_CONFIG = "checkpoints/last/pretrained_model/train_config.json"
 POLL_S = 0.5
 
@@ -115,6 +117,7 @@ class Bench:
     eval_freq: int | None = None
     save_freq: int | None = None
     train_args: list[str] = field(default_factory=list)  # forwarded to every lerobot-train call
+    archive: dict[str, dict] = field(default_factory=dict)  # key -> run record of the last results.json
 
     def run_dir(self, run: Run) -> Path:
         return self.out / "runs" / run.key
@@ -141,8 +144,20 @@ class Bench:
         path = self.run_dir(run) / RUN_FILE
         return json.loads(path.read_text()) if path.is_file() else {}
 
+    def archived(self, run: Run) -> dict | None:
+        """The run's record in the last results.json if its folder is gone; one with another schedule is an error."""
+        record = self.archive.get(run.key)
+        if record is None or (self.run_dir(run) / RUN_FILE).is_file():
+            return None
+        if (record["steps"], record["eval_freq"]) != self.schedule(run):
+            raise BenchError(f"run {run.key} in {self.out / RESULTS_FILE} was made with {record['steps']} steps, "
+                             f"eval every {record['eval_freq']}; use another --out")
+        return record
+
     def state(self, run: Run) -> str:
         """'done', 'resume' (a checkpoint exists) or 'fresh'; a run made with other arguments is an error."""
+        if (archived := self.archived(run)) is not None:
+            return "done" if archived["status"] == "done" else "fresh"  # an unfinished one lost its checkpoint
         record = self.record(run)
         if record and record["argv"][1:] != self.command(run)[1:]:  # the lerobot-train path may differ
             raise BenchError(f"run {run.key} in {self.out} was started with other arguments "
@@ -308,7 +323,20 @@ def plan(args: argparse.Namespace) -> Bench:
             for seed in args.seeds for task in args.tasks for n in args.trajectories for variant in args.variants
             for t in (t_axis if variant in DIFFUSION_VARIANTS else [None])]
     runs = list(dict.fromkeys(runs))
-    return Bench(args.out.resolve(), runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args)
+    out = args.out.resolve()
+    return Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, _archive(out))
+
+
+def _archive(out: Path) -> dict[str, dict]:
+    """The run records of `out`'s results.json, by key (none if it has none)."""
+    path = out / RESULTS_FILE
+    if not path.is_file():
+        return {}
+    try:
+        return {r["key"]: r for r in json.loads(path.read_text())["runs"]}
+    except (ValueError, KeyError, TypeError) as e:
+        raise BenchError(f"{path} is not a bench report ({type(e).__name__}: {e}); move it away or use another "
+                         "--out") from None
 
 
 def run_bench(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ from lerobot_sd2ail import analysis
 from lerobot_sd2ail.bench import (
     ANALYSIS_KEYS,
     LOG_FILE,
+    RESULTS_FILE,
     TASKS,
     Bench,
     BenchError,
@@ -20,7 +21,7 @@ from lerobot_sd2ail.bench import (
     parse_log,
 )
 
-RESULTS, TABLE = "results.json", "table.md"
+TABLE = "table.md"
 
 
 def _finite(value: float | None) -> float | None:
@@ -45,7 +46,10 @@ def _reported(runs: list[dict]) -> list[dict]:
 
 
 def run_results(bench: Bench, run: Run) -> dict:
-    """One run's record: its identity, status, every evaluation and analysis metric, and missing evaluations."""
+    """One run's record: its identity, status, every evaluation and analysis metric, and missing evaluations; read
+    from its folder, or kept from the last results.json if the folder is gone."""
+    if (archived := bench.archived(run)) is not None:
+        return archived
     folder = bench.run_dir(run)
     record = bench.record(run)
     log = folder / LOG_FILE
@@ -233,7 +237,7 @@ def write_report(bench: Bench) -> list[Path]:
     """Write results.json, table.md and the PNGs into the bench's output folder; return their paths."""
     bench.out.mkdir(parents=True, exist_ok=True)
     results = collect(bench)
-    paths = [bench.out / RESULTS, bench.out / TABLE]
+    paths = [bench.out / RESULTS_FILE, bench.out / TABLE]
     paths[0].write_text(json.dumps(results, indent=1, allow_nan=False) + "\n")
     paths[1].write_text(markdown_table(results))
     groups: dict[tuple[str, int], list[dict]] = {}

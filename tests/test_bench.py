@@ -233,6 +233,31 @@ def test_finished_runs_are_skipped(bench: dict, capsys):
     assert "2 runs: 2 done, 0 to resume, 0 to start" in capsys.readouterr().out
 
 
+def test_results_json_keeps_runs_whose_folders_are_gone(bench: dict, tmp_path: Path, capsys):
+    out = tmp_path / "out"  # the report alone, as a clone of the repository has it (runs/ is not kept)
+    out.mkdir()
+    results = (bench["out"] / "results.json").read_text()
+    (out / "results.json").write_text(results)
+    argv = bench_argv(out, bench["demos"])
+    assert main([*argv[:1], "--dry-run", *argv[1:]]) == 0
+    assert "2 runs: 2 done, 0 to resume, 0 to start" in capsys.readouterr().out
+    assert main(argv) == 0  # nothing to run; the report is written again from the kept records
+    assert (out / "results.json").read_text() == results and not (out / "runs").exists()
+    assert (out / "table.md").read_text() == (bench["out"] / "table.md").read_text()
+    unfinished = json.loads(results)
+    unfinished["runs"][0]["status"] = "interrupted"  # its checkpoint went with its folder: it starts afresh
+    (out / "results.json").write_text(json.dumps(unfinished))
+    assert main([*argv[:1], "--dry-run", *argv[1:]]) == 0
+    assert "2 runs: 1 done, 0 to resume, 1 to start" in capsys.readouterr().out
+    assert main(bench_argv(out, bench["demos"], steps=400)) == 2
+    assert "was made with 200 steps, eval every 100; use another --out" in capsys.readouterr().err
+    (out / "results.json").write_text("{}")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "results.json is not a bench report (KeyError" in err and err.count("\n") == 1, err
+    assert (out / "results.json").read_text() == "{}" and not (out / "runs").exists()  # an error writes nothing
+
+
 def smoothed_max(curve: list[float]) -> float:
     """The reference's 4-point window with edge padding, written out: mean of x[i-1 .. i+2], indices clamped."""
     n = len(curve)
