@@ -71,15 +71,9 @@ class SD2AILPolicy(PreTrainedPolicy):
         self.discriminator = None
         if config.uses_discriminator:
             self.discriminator = make_discriminator(
-                config.discriminator_type,
-                obs_dim,
-                action_dim,
-                steps=config.diffusion_steps,
-                beta_start=config.beta_start,
-                beta_end=config.beta_end,
-                hidden_dim=config.disc_hidden_dim,
-                num_layers=config.disc_num_layers,
-                time_dim=config.time_embed_dim,
+                config.discriminator_type, obs_dim, action_dim, steps=config.diffusion_steps,
+                beta_start=config.beta_start, beta_end=config.beta_end, hidden_dim=config.disc_hidden_dim,
+                num_layers=config.disc_num_layers, time_dim=config.time_embed_dim,
             )
             if config.discriminator_type == "diffusion":
                 self.discriminator.diffusion.inference_dtype = self._inference_dtype()
@@ -129,12 +123,17 @@ class SD2AILPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         return self.select_action(batch)[:, None]
 
+    def model_input(self, obs: Tensor, env_action: Tensor) -> Tensor:
+        """x = (normalised obs, action in [-1, 1]) of raw observations and env-scale actions: the discriminator's and
+        the expert buffers' space."""
+        return torch.cat([self.normalize_obs(obs), self.from_env_action(env_action)], -1)
+
     @torch.no_grad()
     def confidence(self, obs: Tensor, env_action: Tensor) -> Tensor:
         """All-T discriminator confidence D(s, a) of raw observations and env-scale actions."""
         if self.discriminator is None:
             raise ValueError("this policy has no discriminator (reward_source='env' or behavior_cloning)")
-        return self.discriminator.confidence(torch.cat([self.normalize_obs(obs), self.from_env_action(env_action)], -1))
+        return self.discriminator.confidence(self.model_input(obs, env_action))
 
     def reset(self) -> None:
         """Stateless between env steps."""
@@ -284,9 +283,8 @@ class SD2AILPolicy(PreTrainedPolicy):
         arrays = load_expert_arrays(meta.repo_id, meta.root, episodes, cfg.env_task, cfg.env_task_kwargs)
         if cfg.normalize_observations and not self._resuming:
             self._fit_obs_normalisation(arrays.observations)
-        obs = self.normalize_obs(torch.from_numpy(arrays.observations).to(self.obs_mean))
-        act = self.from_env_action(torch.from_numpy(arrays.actions).to(self.obs_mean))
-        x = torch.cat([obs, act], dim=-1).cpu()
+        x = self.model_input(*(torch.from_numpy(a).to(self.obs_mean) for a in (arrays.observations, arrays.actions)))
+        x = x.cpu()
         trajectories = [x[start:end] for start, end in arrays.episode_bounds]
         experts = ExpertReplay(trajectories, cfg.zeta, cfg.priority_eps, cfg.use_pedr and not cfg.behavior_cloning)
         online = not cfg.behavior_cloning

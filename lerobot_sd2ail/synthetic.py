@@ -78,11 +78,10 @@ def from_model_space(policy: SD2AILPolicy, x: Tensor, confidence: Tensor, step: 
 
 def to_model_space(policy: SD2AILPolicy, data: PseudoExperts) -> tuple[Tensor, Tensor]:
     """(rows x for the pseudo-expert buffer, their (confidence, step) info columns)."""
-    obs = policy.normalize_obs(torch.from_numpy(data.observations).to(policy.obs_mean))
-    act = policy.from_env_action(torch.from_numpy(data.actions).to(policy.obs_mean))
+    x = policy.model_input(*(torch.from_numpy(a).to(policy.obs_mean) for a in (data.observations, data.actions)))
     columns = (data.confidence, data.generated_at_step)
     info = torch.stack([torch.from_numpy(np.asarray(c, dtype=np.float64)) for c in columns], dim=1)
-    return torch.cat([obs, act], dim=-1).cpu(), info
+    return x.cpu(), info
 
 
 def buffer_contents(policy: SD2AILPolicy) -> PseudoExperts | None:

@@ -163,6 +163,15 @@ def test_raw_observations_when_normalisation_is_off(hopper_demos):
     assert torch.equal(policy.normalize_obs(obs), obs)
 
 
+def test_model_input_is_normalised_observations_and_unit_actions(hopper_demos):
+    policy = make(hopper_demos)
+    policy.forward({})  # fits the observation statistics
+    obs, env_action = torch.randn(6, 11) * 3, torch.tensor([[-2.0, 0.5, 1.5]]).repeat(6, 1)
+    x = policy.model_input(obs, env_action)
+    assert torch.allclose(x[:, :11], (obs - policy.obs_mean) / policy.obs_std) and policy.obs_std.min() > 0
+    assert torch.equal(x[:, 11:], torch.tensor([[-1.0, 0.5, 1.0]]).repeat(6, 1))  # Hopper's bounds are ±1; clamped
+
+
 def test_dataset_env_mismatch_is_a_clear_error(hopper_demos):
     with pytest.raises(ValueError, match="observation.state dim 11 but Walker2d-v5 expects dim 17"):
         make(hopper_demos, env_task="Walker2d-v5")
