@@ -181,7 +181,7 @@ def main() -> None:
         if tensors:
             result["replay"] = replay_by_tenth(policy, tensors)
         if policy.config.discriminator_type == "diffusion":  # last: the numbers above keep their noise draws
-            x_expert = policy.model_input(s, torch.as_tensor(expert.actions))
+            x_expert = policy.model_input(s, expert.actions)
             result["synthesis"] = synthesis(policy, x_expert, torch.as_tensor(d_expert), tensors, args.candidates)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     for name in ("expert", "expert_states_policy_actions", "rollout"):

@@ -2,9 +2,9 @@
 
 Layout of `--out`: `runs/<task>/traj<n>/<variant>[_T<t>]/seed<s>/` holds `run.json` (argv, status), `train.log` (every
 attempt's lerobot-train output, appended) and `train/` (lerobot-train's output_dir). Evaluations and analysis metrics
-are read back from `train.log`: lerobot-train reports evaluations only on its console (and wandb). `results.json` is
-the durable record: a run whose folder is gone (runs/ is large and usually not kept) keeps its record from there, and
-a finished one is not run again.
+are read back from `train.log` (`bench_report`): lerobot-train reports evaluations only on its console (and wandb).
+`results.json` is the durable record: a run with nothing left of its folder (runs/ is large and need not be kept)
+keeps its record from there, and a finished one is not run again.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import ctypes
 import fcntl
 import json
 import os
-import re
 import shlex
 import shutil
 import signal
@@ -36,18 +35,13 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {  # name -> (table label, lerobot-
     "bc": ("BC", ["--policy.behavior_cloning=true"]),
 }
 DIFFUSION_VARIANTS = ("sd2ail", "diffail", "pseudo-only", "pedr-only")  # the T axis applies to these only
-ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr",  # the paper's analyses
-                 "d_real", "d_agent", "d_pseudo", "tau", "pseudo_admission_rate")  # discriminator diagnostics
 OWN_FLAGS = ("--config_path", "--resume", "--output_dir", "--steps", "--eval_freq", "--save_freq", "--seed",
              "--dataset.")  # lerobot-train options the bench sets itself
 RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE, RESULTS_FILE = "run.json", "train.log", "train", ".lock", "results.json"
 RESUME_CONFIG = "checkpoints/last/pretrained_model/train_config.json"
+PATH_FLAGS = ("--config_path=", "--dataset.root=", "--output_dir=")  # machine-dependent: left out of a record's args
+RECORD_KEYS = ("key", "status", "steps", "eval_freq")  # what a kept run record needs
 POLL_S = 0.5
-
-_EVAL = re.compile(r"Eval policy at step (\d+)")
-_EPISODES = re.compile(r"Suite per_task aggregated: .*?'sum_rewards': \[([^\]]*)\]")
-_OVERALL = re.compile(r"Suite overall aggregated: \{'avg_sum_reward': ([^,]+),.*?'n_episodes': (\d+)")
-_METRICS = re.compile(r"(?:^|\s)sd2ail ((?:\w+=\S+ ?)+)")
 
 
 class BenchError(DatasetValidationError):
@@ -106,6 +100,14 @@ def load_expert(task: str, root: Path, trajectories: int) -> Expert:
 
 
 @dataclass
+class Archive:
+    """The last results.json of `--out`: its run records by key and the tasks it reported them against."""
+
+    runs: dict[str, dict] = field(default_factory=dict)
+    tasks: dict[str, dict] = field(default_factory=dict)
+
+
+@dataclass
 class Bench:
     """The planned runs and how to start, resume and read each of them."""
 
@@ -117,7 +119,7 @@ class Bench:
     eval_freq: int | None = None
     save_freq: int | None = None
     train_args: list[str] = field(default_factory=list)  # forwarded to every lerobot-train call
-    archive: dict[str, dict] = field(default_factory=dict)  # key -> run record of the last results.json
+    archive: Archive = field(default_factory=Archive)
 
     def run_dir(self, run: Run) -> Path:
         return self.out / "runs" / run.key
@@ -145,13 +147,19 @@ class Bench:
         return json.loads(path.read_text()) if path.is_file() else {}
 
     def archived(self, run: Run) -> dict | None:
-        """The run's record in the last results.json if its folder is gone; one with another schedule is an error."""
-        record = self.archive.get(run.key)
-        if record is None or (self.run_dir(run) / RUN_FILE).is_file():
+        """The run's record in the last results.json if nothing of its folder is left; one made with other arguments
+        is an error (a record without `args`, from an older report, is checked on its schedule only)."""
+        record, folder = self.archive.runs.get(run.key), self.run_dir(run)
+        if record is None or any((folder / name).exists() for name in (RUN_FILE, LOG_FILE, TRAIN_DIR)):
             return None
-        if (record["steps"], record["eval_freq"]) != self.schedule(run):
-            raise BenchError(f"run {run.key} in {self.out / RESULTS_FILE} was made with {record['steps']} steps, "
-                             f"eval every {record['eval_freq']}; use another --out")
+        if record.get("args") is not None:
+            made, asked = shlex.join(record["args"]), shlex.join(portable(self.command(run)))
+        else:
+            made, asked = (f"{steps} steps, eval every {freq}" for steps, freq in
+                           ((record["steps"], record["eval_freq"]), self.schedule(run)))
+        if made != asked:
+            raise BenchError(f"run {run.key} in {self.out / RESULTS_FILE} was made with {made}, not {asked}; "
+                             "use another --out")
         return record
 
     def state(self, run: Run) -> str:
@@ -261,34 +269,6 @@ def _die_with_parent() -> None:
         _PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-def parse_log(text: str) -> tuple[list[dict], list[dict]]:
-    """(evaluations, analysis metrics) in a lerobot-train log; a step seen again (after a resume) keeps its last value.
-
-    Evaluations: {"step", "return" (lerobot's avg_sum_reward), "n_episodes", "episode_returns"} from lerobot-train's
-    "Eval policy at step N" / "Suite ... aggregated" lines; metrics: {"env_steps", *ANALYSIS_KEYS present} from the
-    policy's `sd2ail k=v` lines.
-    """
-    evals: dict[int, dict] = {}
-    metrics: dict[int, dict] = {}
-    step, episodes = None, []
-    for line in re.split(r"[\r\n]+", text):
-        if m := _EVAL.search(line):
-            step, episodes = int(m.group(1)), []
-        elif (m := _EPISODES.search(line)) and step is not None:
-            episodes = [float(v) for v in m.group(1).split(",") if v.strip()]
-        elif (m := _OVERALL.search(line)) and step is not None:
-            evals[step] = {"step": step, "return": float(m.group(1)), "n_episodes": int(m.group(2)),
-                           "episode_returns": episodes}
-            step = None
-        elif m := _METRICS.search(line):
-            values = dict(pair.split("=", 1) for pair in m.group(1).split())
-            found = {k: float(values[k]) for k in ANALYSIS_KEYS if k in values}
-            if found and "env_steps" in values:
-                env_steps = int(float(values["env_steps"]))
-                metrics[env_steps] = {"env_steps": env_steps, **found}
-    return [evals[s] for s in sorted(evals)], [metrics[s] for s in sorted(metrics)]
-
-
 def _datasets(specs: list[str], tasks: list[str]) -> dict[str, Path]:
     roots: dict[str, Path] = {}
     for spec in specs:
@@ -324,19 +304,34 @@ def plan(args: argparse.Namespace) -> Bench:
             for t in (t_axis if variant in DIFFUSION_VARIANTS else [None])]
     runs = list(dict.fromkeys(runs))
     out = args.out.resolve()
-    return Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, _archive(out))
+    archive = load_archive(out, experts)
+    return Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, archive)
 
 
-def _archive(out: Path) -> dict[str, dict]:
-    """The run records of `out`'s results.json, by key (none if it has none)."""
+def portable(argv: list[str]) -> list[str]:
+    """A lerobot-train argv without the program and the machine's paths: what a kept record is checked against."""
+    return [a for a in argv[1:] if not a.startswith(PATH_FLAGS)]
+
+
+def load_archive(out: Path, experts: dict[str, Expert]) -> Archive:
+    """`out`'s results.json (empty if there is none); one made with another expert dataset is an error."""
     path = out / RESULTS_FILE
     if not path.is_file():
-        return {}
+        return Archive()
     try:
-        return {r["key"]: r for r in json.loads(path.read_text())["runs"]}
+        report = json.loads(path.read_text())
+        archive = Archive({r["key"]: r for r in report["runs"]}, dict(report["tasks"]))
+        lacking = next((f"a run record lacks '{k}'" for r in archive.runs.values() for k in RECORD_KEYS if k not in r),
+                       None)
     except (ValueError, KeyError, TypeError) as e:
-        raise BenchError(f"{path} is not a bench report ({type(e).__name__}: {e}); move it away or use another "
-                         "--out") from None
+        lacking = f"{type(e).__name__}: {e}"
+    if lacking:
+        raise BenchError(f"{path} is not a bench report ({lacking}); move it away or use another --out")
+    for task, expert in experts.items():
+        if task in archive.tasks and archive.tasks[task].get("episode_returns") != expert.returns:
+            raise BenchError(f"{path} was made with another expert dataset for task '{task}' (episode returns differ "
+                             f"from {expert.root}'s); use another --out")
+    return archive
 
 
 def run_bench(args: argparse.Namespace) -> int:

@@ -4,24 +4,23 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from lerobot_sd2ail import analysis
-from lerobot_sd2ail.bench import (
-    ANALYSIS_KEYS,
-    LOG_FILE,
-    RESULTS_FILE,
-    TASKS,
-    Bench,
-    BenchError,
-    Run,
-    parse_log,
-)
+from lerobot_sd2ail.bench import LOG_FILE, RESULTS_FILE, TASKS, Bench, BenchError, Run, portable
 
 TABLE = "table.md"
+ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr",  # the paper's analyses
+                 "d_real", "d_agent", "d_pseudo", "tau", "pseudo_admission_rate")  # discriminator diagnostics
+
+_EVAL = re.compile(r"Eval policy at step (\d+)")
+_EPISODES = re.compile(r"Suite per_task aggregated: .*?'sum_rewards': \[([^\]]*)\]")
+_OVERALL = re.compile(r"Suite overall aggregated: \{'avg_sum_reward': ([^,]+),.*?'n_episodes': (\d+)")
+_METRICS = re.compile(r"(?:^|\s)sd2ail ((?:\w+=\S+ ?)+)")
 
 
 def _finite(value: float | None) -> float | None:
@@ -45,9 +44,37 @@ def _reported(runs: list[dict]) -> list[dict]:
     return [r for r in runs if r["status"] == "done"] or runs
 
 
+def parse_log(text: str) -> tuple[list[dict], list[dict]]:
+    """(evaluations, analysis metrics) in a lerobot-train log; a step seen again (after a resume) keeps its last value.
+
+    Evaluations: {"step", "return" (lerobot's avg_sum_reward), "n_episodes", "episode_returns"} from lerobot-train's
+    "Eval policy at step N" / "Suite ... aggregated" lines; metrics: {"env_steps", *ANALYSIS_KEYS present} from the
+    policy's `sd2ail k=v` lines.
+    """
+    evals: dict[int, dict] = {}
+    metrics: dict[int, dict] = {}
+    step, episodes = None, []
+    for line in re.split(r"[\r\n]+", text):
+        if m := _EVAL.search(line):
+            step, episodes = int(m.group(1)), []
+        elif (m := _EPISODES.search(line)) and step is not None:
+            episodes = [float(v) for v in m.group(1).split(",") if v.strip()]
+        elif (m := _OVERALL.search(line)) and step is not None:
+            evals[step] = {"step": step, "return": float(m.group(1)), "n_episodes": int(m.group(2)),
+                           "episode_returns": episodes}
+            step = None
+        elif m := _METRICS.search(line):
+            values = dict(pair.split("=", 1) for pair in m.group(1).split())
+            found = {k: float(values[k]) for k in ANALYSIS_KEYS if k in values}
+            if found and "env_steps" in values:
+                env_steps = int(float(values["env_steps"]))
+                metrics[env_steps] = {"env_steps": env_steps, **found}
+    return [evals[s] for s in sorted(evals)], [metrics[s] for s in sorted(metrics)]
+
+
 def run_results(bench: Bench, run: Run) -> dict:
-    """One run's record: its identity, status, every evaluation and analysis metric, and missing evaluations; read
-    from its folder, or kept from the last results.json if the folder is gone."""
+    """One run's record: its identity, arguments, status, every evaluation and analysis metric, and missing
+    evaluations; read from its folder, or kept from the last results.json if nothing of the folder is left."""
     if (archived := bench.archived(run)) is not None:
         return archived
     folder = bench.run_dir(run)
@@ -61,7 +88,8 @@ def run_results(bench: Bench, run: Run) -> dict:
     missing = [s for s in range(eval_freq, steps + 1, eval_freq) if s not in got] if status == "done" else []
     return {"key": run.key, "task": run.task, "env": TASKS[run.task], "trajectories": run.trajectories,
             "variant": run.variant, "label": run.label, "diffusion_steps": run.diffusion_steps, "seed": run.seed,
-            "status": status, "steps": steps, "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
+            "args": portable(record["argv"]) if "argv" in record else None, "status": status, "steps": steps,
+            "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
             "analysis": [{k: _finite(v) if k != "env_steps" else v for k, v in m.items()} for m in metrics],
             "log": str(log)}
 
@@ -86,9 +114,11 @@ def summarise(runs: list[dict], expert_return: float) -> dict:
 
 def collect(bench: Bench) -> dict:
     """Everything the report shows, as one JSON-able dict."""
-    runs = [run_results(bench, run) for run in bench.runs]
-    tasks = {t: {"env": TASKS[t], "dataset": str(e.root), "episodes": e.episodes, "episode_returns": e.returns,
-                 "expert_return": e.mean_return} for t, e in bench.experts.items()}
+    planned = {run.key: run_results(bench, run) for run in bench.runs}  # runs outside the plan keep their records
+    runs = [planned.pop(key, record) for key, record in bench.archive.runs.items()] + list(planned.values())
+    tasks = {**bench.archive.tasks, **{t: {"env": TASKS[t], "dataset": str(e.root), "episodes": e.episodes,
+                                           "episode_returns": e.returns, "expert_return": e.mean_return}
+                                       for t, e in bench.experts.items()}}
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
         groups.setdefault((r["task"], r["trajectories"], r["label"]), []).append(r)

@@ -123,9 +123,10 @@ class SD2AILPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         return self.select_action(batch)[:, None]
 
-    def model_input(self, obs: Tensor, env_action: Tensor) -> Tensor:
+    def model_input(self, obs: Tensor | np.ndarray, env_action: Tensor | np.ndarray) -> Tensor:
         """x = (normalised obs, action in [-1, 1]) of raw observations and env-scale actions: the discriminator's and
         the expert buffers' space."""
+        obs, env_action = (torch.as_tensor(v).to(self.obs_mean) for v in (obs, env_action))
         return torch.cat([self.normalize_obs(obs), self.from_env_action(env_action)], -1)
 
     @torch.no_grad()
@@ -283,8 +284,7 @@ class SD2AILPolicy(PreTrainedPolicy):
         arrays = load_expert_arrays(meta.repo_id, meta.root, episodes, cfg.env_task, cfg.env_task_kwargs)
         if cfg.normalize_observations and not self._resuming:
             self._fit_obs_normalisation(arrays.observations)
-        x = self.model_input(*(torch.from_numpy(a).to(self.obs_mean) for a in (arrays.observations, arrays.actions)))
-        x = x.cpu()
+        x = self.model_input(arrays.observations, arrays.actions).cpu()
         trajectories = [x[start:end] for start, end in arrays.episode_bounds]
         experts = ExpertReplay(trajectories, cfg.zeta, cfg.priority_eps, cfg.use_pedr and not cfg.behavior_cloning)
         online = not cfg.behavior_cloning

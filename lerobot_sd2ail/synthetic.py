@@ -78,7 +78,7 @@ def from_model_space(policy: SD2AILPolicy, x: Tensor, confidence: Tensor, step: 
 
 def to_model_space(policy: SD2AILPolicy, data: PseudoExperts) -> tuple[Tensor, Tensor]:
     """(rows x for the pseudo-expert buffer, their (confidence, step) info columns)."""
-    x = policy.model_input(*(torch.from_numpy(a).to(policy.obs_mean) for a in (data.observations, data.actions)))
+    x = policy.model_input(data.observations, data.actions)
     columns = (data.confidence, data.generated_at_step)
     info = torch.stack([torch.from_numpy(np.asarray(c, dtype=np.float64)) for c in columns], dim=1)
     return x.cpu(), info

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -239,23 +240,46 @@ def test_results_json_keeps_runs_whose_folders_are_gone(bench: dict, tmp_path: P
     results = (bench["out"] / "results.json").read_text()
     (out / "results.json").write_text(results)
     argv = bench_argv(out, bench["demos"])
-    assert main([*argv[:1], "--dry-run", *argv[1:]]) == 0
-    assert "2 runs: 2 done, 0 to resume, 0 to start" in capsys.readouterr().out
+
+    def dry_run(report: dict | None = None) -> str:
+        if report is not None:
+            (out / "results.json").write_text(json.dumps(report))
+        assert main([*argv[:1], "--dry-run", *argv[1:]]) == 0
+        return capsys.readouterr().out
+
+    def refused(report: dict, args: list[str] = argv) -> str:
+        (out / "results.json").write_text(json.dumps(report))
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and not (out / "runs").exists(), err
+        return err
+
+    assert "2 runs: 2 done, 0 to resume, 0 to start" in dry_run()
     assert main(argv) == 0  # nothing to run; the report is written again from the kept records
     assert (out / "results.json").read_text() == results and not (out / "runs").exists()
     assert (out / "table.md").read_text() == (bench["out"] / "table.md").read_text()
-    unfinished = json.loads(results)
-    unfinished["runs"][0]["status"] = "interrupted"  # its checkpoint went with its folder: it starts afresh
-    (out / "results.json").write_text(json.dumps(unfinished))
-    assert main([*argv[:1], "--dry-run", *argv[1:]]) == 0
-    assert "2 runs: 1 done, 0 to resume, 1 to start" in capsys.readouterr().out
-    assert main(bench_argv(out, bench["demos"], steps=400)) == 2
-    assert "was made with 200 steps, eval every 100; use another --out" in capsys.readouterr().err
-    (out / "results.json").write_text("{}")
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "results.json is not a bench report (KeyError" in err and err.count("\n") == 1, err
-    assert (out / "results.json").read_text() == "{}" and not (out / "runs").exists()  # an error writes nothing
+    assert main([a for a in argv if a != "diffail"]) == 0  # a smaller plan keeps the other runs' records
+    assert (out / "results.json").read_text() == results
+    report = json.loads(results)
+    run = report["runs"][0]
+    assert "--seed=0" in run["args"] and not any(a.startswith("--output_dir") for a in run["args"])
+    run["status"] = "interrupted"  # its checkpoint went with its folder: it starts afresh
+    assert "2 runs: 1 done, 0 to resume, 1 to start" in dry_run(report)
+    run["status"] = "done"
+    (out / "runs" / run["key"]).mkdir(parents=True)
+    (out / "runs" / run["key"] / "train.log").write_text("")  # something of the folder is left: the folder decides
+    assert "2 runs: 1 done, 0 to resume, 1 to start" in dry_run(report)
+    shutil.rmtree(out / "runs")
+    err = refused(report, bench_argv(out, bench["demos"], steps=400))
+    assert "was made with" in err and "--steps=200" in err and ", not " in err and "--steps=400" in err
+    run["args"] = None  # an older report: only the schedule is checked
+    assert "was made with 200 steps, eval every 100, not 400 steps, eval every 100" in refused(
+        report, bench_argv(out, bench["demos"], steps=400))
+    report["tasks"]["hopper"]["episode_returns"][0] += 1
+    assert "was made with another expert dataset for task 'hopper'" in refused(report)
+    del run["steps"]
+    assert "is not a bench report (a run record lacks 'steps')" in refused(report)
+    assert "is not a bench report (KeyError" in refused({})
 
 
 def smoothed_max(curve: list[float]) -> float:

@@ -168,7 +168,9 @@ def test_model_input_is_normalised_observations_and_unit_actions(hopper_demos):
     policy.forward({})  # fits the observation statistics
     obs, env_action = torch.randn(6, 11) * 3, torch.tensor([[-2.0, 0.5, 1.5]]).repeat(6, 1)
     x = policy.model_input(obs, env_action)
-    assert torch.allclose(x[:, :11], (obs - policy.obs_mean) / policy.obs_std) and policy.obs_std.min() > 0
+    assert policy.obs_mean.abs().min() > 0 and not torch.allclose(policy.obs_std, torch.ones(11))  # fitted
+    assert torch.allclose(x[:, :11], (obs - policy.obs_mean) / policy.obs_std)
+    assert torch.equal(policy.model_input(obs.double().numpy(), env_action.numpy()), x)  # arrays of any float dtype
     assert torch.equal(x[:, 11:], torch.tensor([[-1.0, 0.5, 1.0]]).repeat(6, 1))  # Hopper's bounds are ±1; clamped
 
 
