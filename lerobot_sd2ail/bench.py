@@ -1,10 +1,10 @@
 """`lerobot-sd2ail bench`: tasks x trajectories x variants (x T) x seeds, each a real, resumable lerobot-train run.
 
-Layout of `--out`: `runs/<task>/traj<n>/<variant>[_T<t>]/seed<s>/` holds `run.json` (argv, status), `train.log` (every
-attempt's lerobot-train output, appended) and `train/` (lerobot-train's output_dir). Evaluations and analysis metrics
-are read back from `train.log` (`bench_report`): lerobot-train reports evaluations only on its console (and wandb).
-`results.json` is the durable record: a run with nothing left of its folder (runs/ is large and need not be kept)
-keeps its record from there, and a finished one is not run again.
+Layout of `--out`: `runs/<task>/traj<n>/<variant>[_T<t>]/seed<s>/` holds `run.json` (argv, status, each launch's
+machine), `train.log` (every attempt's lerobot-train output, appended) and `train/` (lerobot-train's output_dir).
+Evaluations and analysis metrics are read back from `train.log` (`bench_report`): lerobot-train reports evaluations
+only on its console (and wandb). `results.json` is the durable record: a run with nothing left of its folder (runs/ is
+large and need not be kept) keeps its record from there, and a finished one is not run again.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import ctypes
 import fcntl
 import json
 import os
+import platform
 import shlex
 import shutil
 import signal
@@ -42,6 +43,20 @@ RESUME_CONFIG = "checkpoints/last/pretrained_model/train_config.json"
 PATH_FLAGS = ("--config_path=", "--dataset.root=", "--output_dir=")  # machine-dependent: left out of a record's args
 RECORD_KEYS = ("key", "status", "steps", "eval_freq")  # what a kept run record needs
 POLL_S = 0.5
+
+
+def machine() -> dict:
+    """The CPU and torch a run is launched on: other kernels (or no native bf16, where the preset's
+    `disc_inference_precision=auto` means float32) change a run's last digits, and then its course."""
+    import torch
+
+    from lerobot_sd2ail.diffusion import native_bf16
+
+    info = Path("/proc/cpuinfo")
+    names = [line.split(":", 1)[1].strip() for line in (info.read_text().splitlines() if info.is_file() else [])
+             if line.startswith("model name")]
+    return {"cpu": names[0] if names else platform.processor(), "torch": torch.__version__,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16("cpu")}
 
 
 class BenchError(DatasetValidationError):
@@ -197,7 +212,9 @@ class Bench:
                 self._write_record(run, argv=argv)
             else:
                 argv = [_lerobot_train(), f"--config_path={folder / TRAIN_DIR / RESUME_CONFIG}", "--resume=true"]
-            self._write_record(run, status="started")
+            launch = {"state": state, "at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": machine()}
+            launches = [*self.record(run).get("launches", []), launch]
+            self._write_record(run, status="started", launches=launches)
             with (folder / LOG_FILE).open("a") as log:
                 log.write(f"=== bench {state} {time.strftime('%Y-%m-%d %H:%M:%S')}: {shlex.join(argv)}\n")
                 log.flush()

@@ -88,7 +88,8 @@ def run_results(bench: Bench, run: Run) -> dict:
     missing = [s for s in range(eval_freq, steps + 1, eval_freq) if s not in got] if status == "done" else []
     return {"key": run.key, "task": run.task, "env": TASKS[run.task], "trajectories": run.trajectories,
             "variant": run.variant, "label": run.label, "diffusion_steps": run.diffusion_steps, "seed": run.seed,
-            "args": portable(record["argv"]) if "argv" in record else None, "status": status, "steps": steps,
+            "args": portable(record["argv"]) if "argv" in record else None, "launches": record.get("launches", []),
+            "status": status, "steps": steps,
             "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
             "analysis": [{k: _finite(v) if k != "env_steps" else v for k, v in m.items()} for m in metrics],
             "log": str(log)}

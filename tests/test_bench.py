@@ -17,6 +17,7 @@ from lerobot.policies.factory import make_policy
 from safetensors.torch import load_file
 
 from lerobot_sd2ail import analysis
+from lerobot_sd2ail.bench import machine
 from lerobot_sd2ail.bench_report import summarise
 from lerobot_sd2ail.cli import main
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
@@ -220,6 +221,8 @@ def test_interrupted_runs_are_checkpointed_then_resumed(bench: dict):
     results = json.loads((bench["out"] / "results.json").read_text())
     for run in results["runs"]:  # both evaluations, whichever attempt ran them
         assert run["status"] == "done" and [e["step"] for e in run["evals"]] == [100, 200]
+        assert [launch["state"] for launch in run["launches"]] == ["fresh", "resume"]
+        assert all(launch["machine"] == machine() for launch in run["launches"])
         assert run["missing_evals"] == [] and all(e["n_episodes"] == 2 for e in run["evals"])
         assert all(e["return"] == pytest.approx(np.mean(e["episode_returns"])) for e in run["evals"])
 
