@@ -46,8 +46,8 @@ POLL_S = 0.5
 
 
 def machine() -> dict:
-    """The CPU and torch a run is launched on: other kernels (or no native bf16, where the preset's
-    `disc_inference_precision=auto` means float32) change a run's last digits, and then its course."""
+    """The machine a run is launched on (CPU, GPU, the harness's torch): other kernels, or no native bf16 (where the
+    policy's default `disc_inference_precision=auto` means float32), change a run's last digits, and then its course."""
     import torch
 
     from lerobot_sd2ail.diffusion import native_bf16
@@ -55,8 +55,9 @@ def machine() -> dict:
     info = Path("/proc/cpuinfo")
     names = [line.split(":", 1)[1].strip() for line in (info.read_text().splitlines() if info.is_file() else [])
              if line.startswith("model name")]
-    return {"cpu": names[0] if names else platform.processor(), "torch": torch.__version__,
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16("cpu")}
+    return {"cpu": names[0] if names else platform.processor() or platform.machine(), "torch": torch.__version__,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16("cpu"),
+            "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
 
 
 class BenchError(DatasetValidationError):
@@ -205,18 +206,17 @@ class Bench:
             raise BenchError(f"run {run.key} is in use by another process (a bench on {self.out}, or a lerobot-train "
                              "still writing its checkpoint); retry when it has exited") from None
         try:
-            state = self.state(run)
+            state, fields = self.state(run), {}
             if state == "fresh":
                 shutil.rmtree(folder / TRAIN_DIR, ignore_errors=True)  # killed before its first checkpoint
-                argv = self.command(run)
-                self._write_record(run, argv=argv)
+                argv = fields["argv"] = self.command(run)
             else:
                 argv = [_lerobot_train(), f"--config_path={folder / TRAIN_DIR / RESUME_CONFIG}", "--resume=true"]
-            launch = {"state": state, "at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": machine()}
-            launches = [*self.record(run).get("launches", []), launch]
-            self._write_record(run, status="started", launches=launches)
+            now = time.strftime("%Y-%m-%d %H:%M:%S %z")
+            launches = [*self.record(run).get("launches", []), {"state": state, "at": now, "machine": machine()}]
+            self._write_record(run, **fields, status="started", launches=launches)
             with (folder / LOG_FILE).open("a") as log:
-                log.write(f"=== bench {state} {time.strftime('%Y-%m-%d %H:%M:%S')}: {shlex.join(argv)}\n")
+                log.write(f"=== bench {state} {now}: {shlex.join(argv)}\n")
                 log.flush()
                 env = {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", **os.environ}
                 proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,

@@ -73,8 +73,9 @@ def parse_log(text: str) -> tuple[list[dict], list[dict]]:
 
 
 def run_results(bench: Bench, run: Run) -> dict:
-    """One run's record: its identity, arguments, status, every evaluation and analysis metric, and missing
-    evaluations; read from its folder, or kept from the last results.json if nothing of the folder is left."""
+    """One run's record: its identity, arguments, launches (None if made before they were recorded), status, every
+    evaluation and analysis metric, and missing evaluations; read from its folder, or kept from the last results.json
+    if nothing of the folder is left."""
     if (archived := bench.archived(run)) is not None:
         return archived
     folder = bench.run_dir(run)
@@ -88,9 +89,8 @@ def run_results(bench: Bench, run: Run) -> dict:
     missing = [s for s in range(eval_freq, steps + 1, eval_freq) if s not in got] if status == "done" else []
     return {"key": run.key, "task": run.task, "env": TASKS[run.task], "trajectories": run.trajectories,
             "variant": run.variant, "label": run.label, "diffusion_steps": run.diffusion_steps, "seed": run.seed,
-            "args": portable(record["argv"]) if "argv" in record else None, "launches": record.get("launches", []),
-            "status": status, "steps": steps,
-            "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
+            "args": portable(record["argv"]) if "argv" in record else None, "launches": record.get("launches"),
+            "status": status, "steps": steps, "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
             "analysis": [{k: _finite(v) if k != "env_steps" else v for k, v in m.items()} for m in metrics],
             "log": str(log)}
 

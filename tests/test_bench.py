@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import signal
 import threading
@@ -210,6 +211,13 @@ def bench(hopper_demos: Path, tmp_path_factory) -> dict:
             "demos": hopper_demos}
 
 
+def test_machine_names_the_cpu_and_the_torch_build():
+    info = machine()
+    assert set(info) == {"cpu", "torch", "cpu_capability", "native_bf16", "cuda"}
+    assert info["cpu"] and info["torch"] == torch.__version__
+    assert (info["cuda"] is None) == (not torch.cuda.is_available())
+
+
 def test_interrupted_runs_are_checkpointed_then_resumed(bench: dict):
     assert bench["first"] == 130 and bench["second"] == 0
     for variant, state in bench["interrupted"].items():
@@ -221,7 +229,9 @@ def test_interrupted_runs_are_checkpointed_then_resumed(bench: dict):
     results = json.loads((bench["out"] / "results.json").read_text())
     for run in results["runs"]:  # both evaluations, whichever attempt ran them
         assert run["status"] == "done" and [e["step"] for e in run["evals"]] == [100, 200]
-        assert [launch["state"] for launch in run["launches"]] == ["fresh", "resume"]
+        headers = re.findall(r"^=== bench (\w+) (.+?): ", Path(run["log"]).read_text(), re.MULTILINE)
+        assert [state for state, _ in headers] == ["fresh", "resume"]
+        assert [(launch["state"], launch["at"]) for launch in run["launches"]] == headers
         assert all(launch["machine"] == machine() for launch in run["launches"])
         assert run["missing_evals"] == [] and all(e["n_episodes"] == 2 for e in run["evals"])
         assert all(e["return"] == pytest.approx(np.mean(e["episode_returns"])) for e in run["evals"])
