@@ -46,7 +46,7 @@ POLL_S = 0.5
 
 
 def machine() -> dict:
-    """The machine a run is launched on (CPU, GPU, the harness's torch): other kernels, or no native bf16 (where the
+    """The machine a run is launched on (CPU, the harness's torch): other kernels, or no native bf16 (where the
     policy's default `disc_inference_precision=auto` means float32), change a run's last digits, and then its course."""
     import torch
 
@@ -56,8 +56,7 @@ def machine() -> dict:
     names = [line.split(":", 1)[1].strip() for line in (info.read_text().splitlines() if info.is_file() else [])
              if line.startswith("model name")]
     return {"cpu": names[0] if names else platform.processor() or platform.machine(), "torch": torch.__version__,
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16("cpu"),
-            "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16("cpu")}
 
 
 class BenchError(DatasetValidationError):

@@ -73,7 +73,7 @@ def parse_log(text: str) -> tuple[list[dict], list[dict]]:
 
 
 def run_results(bench: Bench, run: Run) -> dict:
-    """One run's record: its identity, arguments, launches (None if made before they were recorded), status, every
+    """One run's record: its identity, arguments, launches (None if none was recorded), status, every
     evaluation and analysis metric, and missing evaluations; read from its folder, or kept from the last results.json
     if nothing of the folder is left."""
     if (archived := bench.archived(run)) is not None:

@@ -211,11 +211,14 @@ def bench(hopper_demos: Path, tmp_path_factory) -> dict:
             "demos": hopper_demos}
 
 
-def test_machine_names_the_cpu_and_the_torch_build():
+def test_machine_names_the_cpu_and_whether_it_has_native_bf16():
     info = machine()
-    assert set(info) == {"cpu", "torch", "cpu_capability", "native_bf16", "cuda"}
-    assert info["cpu"] and info["torch"] == torch.__version__
-    assert (info["cuda"] is None) == (not torch.cuda.is_available())
+    assert set(info) == {"cpu", "torch", "cpu_capability", "native_bf16"} and info["torch"] == torch.__version__
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
+    if not (flags := re.search(r"^flags\s*:(.*)$", cpuinfo, re.MULTILINE)):
+        pytest.skip("no x86 /proc/cpuinfo flags here")
+    assert info["cpu"] and info["cpu"] in cpuinfo
+    assert info["native_bf16"] == bool(set(flags.group(1).split()) & {"avx512_bf16", "amx_bf16", "amx_tile"})
 
 
 def test_interrupted_runs_are_checkpointed_then_resumed(bench: dict):

@@ -18,8 +18,9 @@ BUNDLED = [  # (task, expert checkpoint, demonstrations, the issue's target retu
     ("HalfCheetah-v5", "experts/halfcheetah", "halfcheetah_expert", 4500.0),
     ("Ant-v5", "experts/ant", "ant_expert", 3500.0),
 ]
-# CPUs with other kernels (AVX2 vs AVX-512) round the policy's float32 forward and MuJoCo's float64 steps differently;
-# from a contact on, the chaotic gaits amplify that (HalfCheetah: 1e-7 at step 35, 3.8 at step 50 on an AVX2 EPYC)
+# Observed on an AVX2-only AMD EPYC against demos recorded on an AVX-512/AMX Xeon: the policy's actions differ by up to
+# 1.7e-6, and under the recorded actions the env's observations differ from a contact on, then diverge (HalfCheetah:
+# 1e-7 at step 35, 3.8 at step 50; Ant from step 120). So the env is checked over the first REPLAY_STEPS frames only.
 REPLAY_STEPS = 20
 ATOL = 1e-5
 
@@ -27,7 +28,8 @@ ATOL = 1e-5
 @pytest.mark.parametrize("task, expert, demos, target", BUNDLED, ids=[b[0] for b in BUNDLED])
 def test_bundled_demos_replay_from_the_bundled_expert(task: str, expert: str, demos: str, target: float):
     """16 episodes with their returns; every frame's action is the checkpoint's deterministic action for its
-    observation, and episode 0 starts as the env does from `reset(seed)` under those actions (to float rounding)."""
+    observation, episode i starts at `reset(seed + i)`, and episode 0's first frames are the env's under its recorded
+    actions (all to 1e-5)."""
     root = DATA / demos
     meta = read_sd2ail_metadata(root)
     assert meta["task"] == task and meta["source"] == {"type": "policy", "policy": f"data/{expert}",
@@ -44,11 +46,16 @@ def test_bundled_demos_replay_from_the_bundled_expert(task: str, expert: str, de
     assert returns.mean() >= target and checked["eval"]["mean"] >= target, f"{task}: below the target {target}"
 
     policy = load_policy(str(DATA / expert), task, deterministic=True)
-    policy_actions = np.stack([policy(state.astype(np.float64)) for state in frames["observation.state"]])
+    policy_actions = np.stack([policy(state) for state in frames["observation.state"]])
     np.testing.assert_allclose(policy_actions, frames["action"], rtol=0, atol=ATOL)
     env = make_task_env(task)
+    for episode in range(16):
+        (start,) = frames["observation.state"][(frames["episode_index"] == episode) & (frames["frame_index"] == 0)]
+        reset = env.reset(seed=meta["seed"] + episode)[0].astype(np.float32)
+        np.testing.assert_allclose(reset, start, rtol=0, atol=ATOL)
     obs, _ = env.reset(seed=meta["seed"])
     states, actions = frames["observation.state"][first][:REPLAY_STEPS], frames["action"][first][:REPLAY_STEPS]
+    np.testing.assert_array_equal(frames["frame_index"][first][:REPLAY_STEPS], np.arange(REPLAY_STEPS))  # in order
     for state, action in zip(states, actions, strict=True):
         np.testing.assert_allclose(obs.astype(np.float32), state, rtol=0, atol=ATOL)
         obs, *_ = env.step(action)
