@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -19,6 +18,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch.utils.flop_counter import FlopCounterMode
 
+from lerobot_sd2ail.bench import machine
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.discriminator import discriminator_loss
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
@@ -128,7 +128,7 @@ def main() -> None:
     print(f"no-grad diffusion passes in {disc.diffusion.inference_dtype or torch.float32} (disc_inference_precision="
           f"{cfg.disc_inference_precision})")
     report = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "torch": torch.__version__, "threads": 1},
+        "machine": {**machine(), "threads": 1},
         "inference_dtype": str(disc.diffusion.inference_dtype or torch.float32),
         "dims": {"obs": args.obs_dim, "action": args.action_dim},
         "sgemm_gflops": {str(k): v for k, v in sgemm.items()},

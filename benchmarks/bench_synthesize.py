@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -25,6 +24,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from lerobot_sd2ail.bench import machine
 
 BIN = Path(sys.executable).parent
 RUN_DIR = Path("outputs/bench_synthesize/hopper_expert_run")
@@ -125,7 +126,7 @@ def main() -> None:
           f"{e2e['admitted_per_min']:,.0f} admitted/min (start-up and dataset writing included)")
     report = {"benchmark": "synthesize", "target_admitted_per_min": 200_000, "checkpoint": str(path),
               "disc_hidden_dim": config["disc_hidden_dim"], "diffusion_steps": config["diffusion_steps"],
-              "torch_threads": 1, "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+              "torch_threads": 1, "machine": machine(),
               "load_average_1min": os.getloadavg()[0], "sampling": rates, "sampling_2_threads": two_threads,
               "end_to_end": e2e}
     args.out.parent.mkdir(parents=True, exist_ok=True)

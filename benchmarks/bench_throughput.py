@@ -22,6 +22,8 @@ from pathlib import Path
 
 import torch
 
+from lerobot_sd2ail.bench import machine
+
 VARIANTS = {"plain_sac": ["--policy.reward_source=env"], "sd2ail": []}
 RATE = re.compile(r"sd2ail .*env_steps_per_s=([0-9.e+]+)")
 LOOP = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
@@ -141,6 +143,8 @@ def main() -> None:
         "variants": results,
         "sd2ail_over_plain_sac": ratio,
         "command": " ".join(["python", *sys.argv]),
+        "machine": machine(),
+        "at": time.strftime("%Y-%m-%d %H:%M:%S %z"),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
