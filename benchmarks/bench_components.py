@@ -22,7 +22,7 @@ from lerobot_sd2ail.bench import machine
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.discriminator import discriminator_loss
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.online import tune_allocator
+from lerobot_sd2ail.process import tune_allocator
 from lerobot_sd2ail.pseudo_experts import synthesize
 
 

@@ -58,7 +58,7 @@ def sampling_rate(path: Path, batch_size: int, candidates: int, precision: str |
 
     from lerobot_sd2ail.hub import read_summary
     from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-    from lerobot_sd2ail.online import tune_allocator
+    from lerobot_sd2ail.process import tune_allocator
     from lerobot_sd2ail.pseudo_experts import synthesize
 
     config = PreTrainedConfig.from_pretrained(path)

@@ -187,7 +187,7 @@ def breakdown(root: Path, warmup: int, updates: int, **overrides) -> dict[str, f
 
     for _ in range(warmup + 20):
         one_step(policy, optimizer)
-    timed_method(policy, "_collect", "env step + actor")
+    timed_method(policy.online_run, "collect", "env step + actor")
     timed_method(policy.sac, "critic_loss", "critic loss")
     timed_method(policy.sac, "actor_and_temperature_loss", "actor + temperature loss")
     if policy.discriminator is not None:

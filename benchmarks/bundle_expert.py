@@ -91,7 +91,8 @@ def main() -> None:
     rel_expert, dataset = f"{data.name}/experts/{args.name}", f"{data.name}/{args.name}_expert"
     note = f", {args.training_note}" if args.training_note else ""
     record = [
-        "lerobot-sd2ail", "record", "--policy", rel_expert, "--task", args.task, "--episodes", str(args.demo_episodes),
+        "lerobot-sd2ail", "record", "--policy.path", rel_expert, "--task", args.task,
+        "--episodes", str(args.demo_episodes),
         "--seed", "0", "--deterministic", "--repo-id", f"local/{args.name}_expert", "--root", dataset,
     ]
     meta = {

@@ -29,7 +29,7 @@ from lerobot_sd2ail.bench import relative
 from lerobot_sd2ail.datasets import load_expert_arrays
 from lerobot_sd2ail.envs import make_task_env
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.online import STATE_DIR, STATE_TENSORS
+from lerobot_sd2ail.run_state import STATE_DIR, STATE_TENSORS
 
 
 def segments(values: np.ndarray, size: int) -> list[float]:

@@ -4,21 +4,15 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import Tensor
 
-if TYPE_CHECKING:
-    from lerobot_sd2ail.online import OnlineRun
-
 logger = logging.getLogger(__name__)
 
 SMOOTH_WINDOW = 4  # the reference's plot script: edge-padded 4-point moving average of each seed's curve
 FINAL_EVALS = 5  # final-return protocol: mean of the last 5 evaluations
-PSEUDO_SAMPLE = 10_000  # fd_pseudo_real uses the most recently admitted pseudo-experts (the current generator)
-NN_SAMPLE = 2_000  # nn_pseudo_real: that many recent pseudo-experts against at most that many real frames
 
 ArrayLike = np.ndarray | Tensor | Sequence[float]
 
@@ -107,7 +101,7 @@ def fraction(value: float, expert_return: float) -> float:
     return value / expert_return if expert_return else float("nan")
 
 
-def _measured(metric: Callable[[], float]) -> float | None:
+def measured(metric: Callable[[], float]) -> float | None:
     """`metric()`, or None (left out of the log line) when the run's samples cannot give it."""
     try:
         value = metric()
@@ -115,53 +109,3 @@ def _measured(metric: Callable[[], float]) -> float | None:
         logger.debug("sd2ail: analysis metric not computed: %s", e)
         return None
     return value if np.isfinite(value) else None
-
-
-class TrainingAnalysis:
-    """Analysis metrics of a training run, computed on log steps only; the real-expert statistics are cached.
-
-    A metric the run's samples cannot give (too few frames, a degenerate covariance) is missing from the metrics,
-    never an error that stops training."""
-
-    def __init__(self) -> None:
-        self._real: tuple[np.ndarray, np.ndarray] | None = None
-        self._fd_random: float | None = None
-
-    def metrics(
-        self,
-        run: OnlineRun,
-        rewards: tuple[Tensor, Tensor] | None,
-        warmup_steps: int,
-        normalize_obs: Callable[[Tensor], Tensor],
-    ) -> dict[str, float]:
-        """fd_pseudo_real, fd_random_real (once, cached) and reward_env_corr, where the run has what they need.
-
-        fd_pseudo_real: the last PSEUDO_SAMPLE admitted pseudo-experts vs all real expert frames; nn_pseudo_real: their
-        nearest_neighbour_ratio to the real frames (near-copies score ~0); fd_random_real: the uniformly random first
-        `warmup_steps` transitions of the agent replay vs the same. Samples are in the model's space (observations
-        through `normalize_obs`, the expert statistics; actions in [-1, 1]). `rewards`: (surrogate reward, true env
-        reward) of the update's agent batch.
-        """
-        out: dict[str, float | None] = {}
-        if self._real is None:
-            try:
-                self._real = gaussian_stats(torch.cat([b.data[: b.count] for b in run.experts.buffers]))
-            except ValueError as e:
-                logger.debug("sd2ail: no expert statistics for the Frechet distances: %s", e)
-        real = self._real
-        if real is not None and run.pseudo is not None and len(run.pseudo) >= 2:
-            recent = (run.pseudo.pos - 1 - torch.arange(min(len(run.pseudo), PSEUDO_SAMPLE))) % run.pseudo.capacity
-            pseudo = run.pseudo.data[recent]
-            out["fd_pseudo_real"] = _measured(lambda: frechet_distance_gaussians(*gaussian_stats(pseudo), *real))
-            frames = torch.cat([b.data[: b.count] for b in run.experts.buffers])[:NN_SAMPLE]
-            out["nn_pseudo_real"] = _measured(lambda: nearest_neighbour_ratio(pseudo[:NN_SAMPLE], frames))
-        if real is not None and self._fd_random is None and run.replay is not None and run.collector is not None:
-            warmup, written = warmup_steps, run.collector.env_steps
-            if 2 <= warmup <= written <= run.replay.capacity:  # rows [0, warmup) still hold the random transitions
-                obs = normalize_obs(run.replay.storage["obs"][:warmup])
-                random = torch.cat([obs, run.replay.storage["action"][:warmup].to(obs)], dim=-1)
-                self._fd_random = _measured(lambda: frechet_distance_gaussians(*gaussian_stats(random), *real))
-        out["fd_random_real"] = self._fd_random
-        if rewards is not None:
-            out["reward_env_corr"] = _measured(lambda: pearson(*rewards))
-        return {name: value for name, value in out.items() if value is not None}

@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import importlib
-import inspect
 import json
 import math
-import os
 import shlex
 import sys
 import time
@@ -18,10 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
+from lerobot.utils.constants import HF_LEROBOT_HOME
 from lerobot.utils.random_utils import set_seed
-from tqdm import tqdm
 
 from lerobot_sd2ail.bench import TASKS, VARIANTS, Run, plan
 from lerobot_sd2ail.bench_report import write_report
@@ -29,152 +24,11 @@ from lerobot_sd2ail.converters import convert_dataset
 from lerobot_sd2ail.datasets import (
     ActionBoundsError,
     DatasetValidationError,
-    TaskSpaces,
-    Trajectories,
     check_new_root,
-    out_of_bounds,
     read_sd2ail_metadata,
-    task_info,
-    task_spaces,
     write_expert_dataset,
 )
-from lerobot_sd2ail.envs import TaskKwargs, make_task_env
-
-Policy = Callable[[np.ndarray], Any]  # observation -> action; an optional `reset()` runs before each episode
-
-
-def _deterministic_kwargs(fn: Callable, deterministic: bool, name: str) -> dict[str, bool]:
-    """`{"deterministic": flag}` if `fn` takes that keyword; asking a policy that does not for it is an error."""
-    if "deterministic" in inspect.signature(fn).parameters:
-        return {"deterministic": deterministic}
-    if deterministic:
-        raise DatasetValidationError(f"--deterministic: {name} takes no 'deterministic' argument")
-    return {}
-
-
-class LeRobotPolicy:
-    """A LeRobot checkpoint as an observation -> action function: preprocessor, select_action, postprocessor."""
-
-    def __init__(self, path: Path, task: str, task_kwargs: TaskKwargs | None, deterministic: bool):
-        if not (path / "config.json").is_file():
-            raise DatasetValidationError(f"--policy {path} has no config.json (pass a pretrained_model folder)")
-        self.config = PreTrainedConfig.from_pretrained(path)
-        obs_dim, act_dim, _ = task_info(task, task_kwargs)
-        for features, key, dim in ((self.config.input_features, OBS_STATE, obs_dim),
-                                   (self.config.output_features, ACTION, act_dim)):
-            shape = features[key].shape if key in features else None
-            if shape != (dim,):
-                raise DatasetValidationError(f"policy {path} has {key} of shape {shape} but {task} needs ({dim},)")
-        self.policy = get_policy_class(self.config.type).from_pretrained(path, config=self.config)
-        self.policy.eval()
-        device = {"device_processor": {"device": str(self.config.device)}}  # this machine's device, as in lerobot-eval
-        self.preprocessor, self.postprocessor = make_pre_post_processors(
-            self.config, pretrained_path=str(path), preprocessor_overrides=device
-        )
-        self.kwargs = _deterministic_kwargs(self.policy.select_action, deterministic, f"policy {path}")
-
-    def reset(self) -> None:
-        self.policy.reset()
-
-    @torch.inference_mode()
-    def __call__(self, observation: np.ndarray) -> np.ndarray:
-        state = torch.from_numpy(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
-        action = self.postprocessor(self.policy.select_action(self.preprocessor({OBS_STATE: state}), **self.kwargs))
-        return action.squeeze(0).cpu().numpy()
-
-
-def load_policy(spec: str, task: str, task_kwargs: TaskKwargs | None = None, deterministic: bool = False) -> Policy:
-    """A LeRobot checkpoint folder, or `module:function` (imported with the current directory on sys.path)."""
-    path = Path(spec)
-    if path.is_dir():
-        return LeRobotPolicy(path / "pretrained_model" if (path / "pretrained_model").is_dir() else path,
-                             task, task_kwargs, deterministic)
-    module_name, _, function_name = spec.partition(":")
-    if not module_name or not function_name:
-        raise DatasetValidationError(f"--policy {spec} is neither a checkpoint folder nor module:function")
-    if os.getcwd() not in sys.path:
-        sys.path.insert(0, os.getcwd())
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        if e.name != module_name and not module_name.startswith(f"{e.name}."):
-            raise  # the module exists but one of its own imports is missing
-        raise DatasetValidationError(f"--policy {spec}: no module named '{module_name}'") from e
-    function = getattr(module, function_name, None)
-    if not callable(function):
-        raise DatasetValidationError(f"--policy {spec}: module '{module_name}' has no function '{function_name}'")
-    kwargs = _deterministic_kwargs(function, deterministic, spec)
-    return lambda observation: function(observation, **kwargs)
-
-
-def _checked_action(raw: Any, spaces: TaskSpaces, task: str, episode: int, step: int, clip: bool) -> np.ndarray:
-    """The policy's action as float32 of the task's shape, finite and inside its bounds (clipped there if `clip`)."""
-    action = np.asarray(raw)
-    where = f"at episode {episode} step {step}"
-    if action.dtype.kind not in "fiu" or action.size != spaces.act_dim:
-        raise DatasetValidationError(
-            f"policy returned an action of shape {action.shape} and dtype {action.dtype} {where} "
-            f"but {task} actions have shape ({spaces.act_dim},)"
-        )
-    action = action.reshape(spaces.act_dim).astype(np.float32)
-    if not np.isfinite(action).all():
-        raise DatasetValidationError(f"policy returned a non-finite action {action.tolist()} {where}")
-    if clip:
-        return np.clip(action, spaces.low, spaces.high).astype(np.float32)
-    excess = out_of_bounds(action[None].astype(np.float64), spaces.low, spaces.high)[0]
-    if excess.any():
-        dim = int(np.argmax(excess))
-        raise ActionBoundsError(
-            f"policy returned an action outside the {task} action bounds {where}: {ACTION}[{dim}] = "
-            f"{float(action[dim]):.6g}, bounds [{spaces.low[dim]:.6g}, {spaces.high[dim]:.6g}] (--clip-actions clips "
-            "actions to the bounds)"
-        )
-    return action
-
-
-def rollout(
-    policy: Policy,
-    task: str,
-    episodes: int,
-    seed: int,
-    task_kwargs: TaskKwargs | None = None,
-    max_steps: int | None = None,
-    clip_actions: bool = False,
-) -> Trajectories:
-    """Run `policy` for `episodes` episodes of `task`: episode i resets with seed + i; global RNGs get `seed`.
-
-    An action outside the task's bounds is an error, or with `clip_actions` clipped to them (as MuJoCo applies it)
-    before it is stepped and stored."""
-    spaces = task_spaces(task, task_kwargs)
-    act_dim = spaces.act_dim
-    set_seed(seed)
-    env = make_task_env(task, task_kwargs, **({"max_episode_steps": max_steps} if max_steps else {}))
-    frames: dict[str, list] = {"obs": [], "act": [], "rew": [], "term": [], "trunc": []}
-    lengths = []
-    try:
-        with tqdm(total=episodes, desc=f"record {task}", unit="episode") as bar:
-            for episode in range(episodes):
-                if callable(getattr(policy, "reset", None)):
-                    policy.reset()
-                obs, _ = env.reset(seed=seed + episode)
-                step, done, episode_return = 0, False, 0.0
-                while not done:
-                    action = _checked_action(policy(obs), spaces, task, episode, step, clip_actions)
-                    next_obs, reward, terminated, truncated, _ = env.step(action)
-                    for key, value in zip(frames, (obs, action, reward, terminated, truncated), strict=True):
-                        frames[key].append(value)
-                    obs, step, done = next_obs, step + 1, terminated or truncated
-                    episode_return += reward
-                lengths.append(step)
-                bar.set_postfix(steps=step, ret=f"{episode_return:.1f}", refresh=False)
-                bar.update()
-    finally:
-        env.close()
-    return Trajectories(
-        np.asarray(frames["obs"], dtype=np.float32), np.asarray(frames["act"], dtype=np.float32).reshape(-1, act_dim),
-        np.asarray(frames["rew"], dtype=np.float32), np.asarray(frames["term"], dtype=bool),
-        np.asarray(frames["trunc"], dtype=bool), np.asarray(lengths, dtype=np.int64),
-    )
+from lerobot_sd2ail.recording import load_policy, rollout
 
 
 def _json_object(text: str) -> dict:
@@ -246,7 +100,8 @@ def run_record(args: argparse.Namespace) -> int:
 
 def add_record(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("record", help="roll out a policy into an expert LeRobotDataset")
-    parser.add_argument("--policy", required=True, help="LeRobot checkpoint folder or module:function (obs -> action)")
+    parser.add_argument("--policy.path", dest="policy", required=True,
+                        help="LeRobot checkpoint folder or module:function (obs -> action)")
     parser.add_argument("--episodes", type=_positive_int, required=True, help="number of episodes to record")
     parser.add_argument("--seed", type=_seed, default=0, help="episode i is reset with seed + i")
     parser.add_argument("--max-steps", type=_positive_int, help="episode time limit (default: the task's)")

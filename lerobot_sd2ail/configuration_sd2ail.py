@@ -14,7 +14,9 @@ from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamConfig, OptimizerConfig, OptimizerParams
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from lerobot_sd2ail import internals
 from lerobot_sd2ail.errors import ConfigError
+from lerobot_sd2ail.preflight import check_dataset_selection
 
 REWARD_SOURCES = ("discriminator", "env")
 INFERENCE_PRECISIONS = ("auto", "bfloat16", "float32")
@@ -186,6 +188,10 @@ class SD2AILConfig(PreTrainedConfig):
 
     # --- runtime ---
     torch_threads: int | None = 1  # torch.set_num_threads for the training process (this RL is update-bound)
+    # process-wide settings applied when training starts (lerobot_sd2ail/process.py): keep freed activations in
+    # glibc's heap (no-op off glibc), and turn SIGINT/SIGTERM into a checkpoint written before the process exits
+    tune_allocator: bool = True
+    checkpoint_on_signal: bool = True
     # torch.compile the diffusion passes (confidence, training confidence, reverse sampling): true | false | None =
     # only in runs of at least COMPILE_MIN_UPDATES updates, where the ~1 min of compilation pays for itself. Falls
     # back to eager passes where torch.compile does not work; float results differ from eager in the last bits
@@ -277,10 +283,7 @@ class SD2AILConfig(PreTrainedConfig):
         lerobot-train asks for the preset right after parsing, before it loads the dataset (not on --resume): the
         dataset selection (--dataset.root, --dataset.episodes) is checked here, so its errors come first and clear.
         """
-        from lerobot_sd2ail.online import find_train_context
-        from lerobot_sd2ail.preflight import check_dataset_selection
-
-        check_dataset_selection(find_train_context())
+        check_dataset_selection(internals.train_pipeline_config())
         return FusedAdamConfig(lr=self.critic_lr, betas=self.sac_betas, weight_decay=0.0, grad_clip_norm=0.0)
 
     def get_scheduler_preset(self) -> None:

@@ -114,12 +114,6 @@ def task_spaces(task: str, task_kwargs: TaskKwargs | None = None) -> TaskSpaces:
     return TaskSpaces(spaces.obs_dim, spaces.act_dim, spaces.fps, low, high)
 
 
-def task_info(task: str, task_kwargs: TaskKwargs | None = None) -> tuple[int, int, int]:
-    """(obs_dim, act_dim, fps) of `task`, read from the real env's spaces and metadata."""
-    spaces = task_spaces(task, task_kwargs)
-    return spaces.obs_dim, spaces.act_dim, spaces.fps
-
-
 def out_of_bounds(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """(frames, act_dim) excess of each action value beyond its bound (0 inside, tolerance included)."""
     span = np.where(np.isfinite(high - low), high - low, 0.0)
@@ -316,7 +310,8 @@ def _column(table: pa.Table, key: str) -> np.ndarray:
     return np.array(column.to_numpy(zero_copy_only=False))
 
 
-def _dataset_task(root: Path, recorded: dict | None) -> str | None:
+def dataset_task(root: Path, recorded: dict | None) -> str | None:
+    """The task id of the dataset at `root`: its `recorded` meta/sd2ail.json, else its single task string."""
     if recorded is not None:
         return recorded["task"]
     tasks = load_tasks(root).index.tolist() if (root / "meta" / "tasks.parquet").is_file() else []
@@ -345,11 +340,11 @@ def validate_expert_dataset(
     if info.get("codebase_version") != "v3.0":
         raise DatasetValidationError(f"{root} is a {info.get('codebase_version')} dataset; LeRobot 0.4.4 reads v3.0")
     recorded = read_sd2ail_metadata(root)
-    dataset_task = _dataset_task(root, recorded)
-    if task is None and dataset_task is None:
+    recorded_task = dataset_task(root, recorded)
+    if task is None and recorded_task is None:
         raise DatasetValidationError(f"{root} does not name a single Gymnasium task: pass the task explicitly")
-    task = task or dataset_task
-    if task_kwargs is None and recorded is not None and task == dataset_task:
+    task = task or recorded_task
+    if task_kwargs is None and recorded is not None and task == recorded_task:
         task_kwargs = recorded.get("task_kwargs", {})
     spaces = task_spaces(task, task_kwargs)
     for key, dim, what in ((OBS_STATE, spaces.obs_dim, "observations"), (ACTION, spaces.act_dim, "actions")):
@@ -361,8 +356,8 @@ def validate_expert_dataset(
         if feature["shape"] != (dim,):
             shape = f"dim {feature['shape'][0]}" if len(feature["shape"]) == 1 else f"shape {feature['shape']}"
             raise DatasetValidationError(f"{key} has {shape} but {task} {what} have dim {dim}")
-    if recorded is not None and task != dataset_task:
-        raise DatasetValidationError(f"{root} holds {dataset_task} episodes but the task is {task}")
+    if recorded is not None and task != recorded_task:
+        raise DatasetValidationError(f"{root} holds {recorded_task} episodes but the task is {task}")
     total = info["total_episodes"]
     selected = sorted(set(range(total) if episodes is None else (int(e) for e in episodes)))
     missing = [e for e in selected if not 0 <= e < total]

@@ -9,6 +9,7 @@ from contextlib import AbstractContextManager, nullcontext
 import torch
 from torch import Tensor, nn
 
+from lerobot_sd2ail import internals
 from lerobot_sd2ail.compilation import compiler_works
 
 
@@ -111,8 +112,7 @@ def native_bf16(device: torch.device | str) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     if device.type == "cpu":  # oneDNN also "supports" bf16 on plain AVX-512 by emulation, which is slower than fp32
-        checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
-        return torch.backends.mkldnn.is_available() and any(getattr(torch.cpu, c, lambda: False)() for c in checks)
+        return torch.backends.mkldnn.is_available() and internals.cpu_has_native_bf16()
     return False
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from importlib.resources import files
@@ -33,7 +32,7 @@ from huggingface_hub.errors import (
 from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
 from lerobot.utils.constants import HF_LEROBOT_HOME
 
-from lerobot_sd2ail import synthetic
+from lerobot_sd2ail import internals, synthetic
 from lerobot_sd2ail.datasets import DatasetValidationError
 
 if TYPE_CHECKING:
@@ -98,7 +97,7 @@ def checkpoint_dir(spec: str) -> tuple[Path, str]:
     """(local pretrained_model folder, a description) for a local checkpoint folder or a Hub model id."""
     path = Path(spec)
     if path.is_dir():
-        path = path / "pretrained_model" if (path / "pretrained_model").is_dir() else path
+        path = internals.policy_dir(path)
         if not (path / "config.json").is_file():
             raise CheckpointError(f"--policy.path {spec} has no config.json (pass a pretrained_model folder)")
         return path, str(path.resolve())
@@ -119,10 +118,10 @@ def read_summary(directory: Path) -> dict[str, Any]:
 @torch.no_grad()
 def expert_tau(policy: TrainedPolicy) -> tuple[float, int] | None:
     """(tau = mean all-T D over every real expert frame of the run, frames), on a private fixed-seed RNG stream."""
-    run = policy._run
+    run = policy.online_run
     if run is None or not policy.config.uses_pseudo_experts:
         return None
-    x = torch.cat([buffer.data[: buffer.count] for buffer in run.experts.buffers]).to(policy.obs_mean)
+    x = run.expert_frames().to(policy.obs_mean)
     device = policy.obs_mean.device
     cuda = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=cuda):
@@ -133,18 +132,15 @@ def expert_tau(policy: TrainedPolicy) -> tuple[float, int] | None:
 
 def checkpoint_summary(policy: TrainedPolicy) -> dict[str, Any]:
     """Task, variant, steps, expert data and tau of the run, as stored in SUMMARY_FILE."""
-    cfg, run, ctx, meta = policy.config, policy._run, policy._context, policy._dataset_meta
+    cfg, run, meta = policy.config, policy.online_run, policy.dataset_meta
     summary: dict[str, Any] = {"task": cfg.env_task, "task_kwargs": cfg.env_task_kwargs,
                                "variant": cfg.variant, "switches": {k: getattr(cfg, k) for k in SWITCHES}}
     if run is None:
         return summary
-    episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
-    summary.update(step=run.lerobot_steps(cfg.env_steps_per_update), updates=run.updates,
-                   env_steps=run.collector.env_steps if run.collector else 0,
-                   pseudo_buffer=len(run.pseudo) if run.pseudo is not None else 0)
-    summary["expert"] = {"repo_id": meta.repo_id if meta else None, "episodes": episodes,
-                         "trajectories": len(run.experts.buffers),
-                         "frames": sum(buffer.count for buffer in run.experts.buffers)}
+    counters = run.summary(cfg.env_steps_per_update)
+    summary.update({k: counters[k] for k in ("step", "updates", "env_steps", "pseudo_buffer")})
+    summary["expert"] = {"repo_id": meta.repo_id if meta else None, "episodes": policy.expert_episodes,
+                         "trajectories": counters["trajectories"], "frames": counters["frames"]}
     tau = expert_tau(policy)
     if tau is not None:
         summary.update(tau=tau[0], tau_frames=tau[1])
@@ -155,7 +151,7 @@ def write_checkpoint_extras(policy: TrainedPolicy, directory: Path) -> None:
     """SUMMARY_FILE beside the weights; in a lerobot-train checkpoint with `pseudo_export`, the pseudo-expert export."""
     summary = checkpoint_summary(policy)
     (directory / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
-    if policy.config.pseudo_export and directory.name == "pretrained_model":
+    if policy.config.pseudo_export and internals.is_training_checkpoint(directory):
         export_pseudo_experts(policy, directory.parent / synthetic.EXPORT_DIR, f"`{directory.resolve()}`", summary)
 
 
@@ -177,20 +173,9 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
     return root
 
 
-def _last_eval() -> dict | None:
-    """lerobot-train's most recent `eval_info`, read from the training loop's frame (None if it did not evaluate)."""
-    frame = sys._getframe(1)
-    while frame is not None:
-        info = frame.f_locals.get("eval_info")
-        if isinstance(info, dict) and "overall" in info:
-            return info
-        frame = frame.f_back
-    return None
-
-
 def _evaluation_text(policy: TrainedPolicy) -> str:
-    ctx = policy._context
-    info = _last_eval()
+    ctx = policy.train_context
+    info = internals.train_loop_eval_info()
     if info is None or ctx is None or not ctx.train_cfg.eval_freq or not info.get("per_task"):
         return ("Not evaluated during training. Evaluate with the `lerobot-eval` command below (deterministic "
                 "tanh(mean) actions; lerobot-eval seeds episode i with `--seed` + i).")
@@ -208,7 +193,7 @@ def render_model_card(policy: TrainedPolicy, dataset_repo_id: str | None, licens
     """The model card of hub_cards/model_card.md with the run's real values (lerobot's generate_model_card hook)."""
     cfg = policy.config
     summary = checkpoint_summary(policy)
-    expert, ctx = summary.get("expert"), policy._context
+    expert, ctx = summary.get("expert"), policy.train_context
     steps = "unknown (not saved by lerobot-train)"
     if "step" in summary:
         total = f" of {ctx.steps}" if ctx is not None else ""

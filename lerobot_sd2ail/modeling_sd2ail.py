@@ -1,22 +1,29 @@
-"""SD2AILPolicy: wires SAC, the discriminator, pseudo-expert synthesis and PEDR; forward() is one SD2AIL update."""
+"""SD2AILPolicy: LeRobot's face of SD2AIL. forward() is one SD2AIL update; the online run (online.py) owns the rest.
+
+Layering: the algorithm (diffusion, discriminator, SAC, PEDR, replay) and the online run never import this module;
+lerobot-train enters through the policy's hooks (forward, update, save, push), so this class assembles them, and
+the data and Hub IO it calls see it only through `protocols.TrainedPolicy`.
+"""
 
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from huggingface_hub import ModelCard
 from lerobot.configs.train import TrainPipelineConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
 from safetensors.torch import load_file
 from torch import Tensor
 
-from lerobot_sd2ail.analysis import TrainingAnalysis
+from lerobot_sd2ail import internals
 from lerobot_sd2ail.configuration_sd2ail import COMPILE_MIN_UPDATES, SD2AILConfig
+from lerobot_sd2ail.context import TrainContext, find_train_context, resolve_task
+from lerobot_sd2ail.datasets import ExpertArrays, load_expert_arrays
 from lerobot_sd2ail.diffusion import native_bf16
 from lerobot_sd2ail.discriminator import discriminator_loss, gradient_penalty, make_discriminator, surrogate_reward
 from lerobot_sd2ail.errors import CheckpointError
@@ -27,28 +34,39 @@ from lerobot_sd2ail.hub import (
     render_model_card,
     write_checkpoint_extras,
 )
-from lerobot_sd2ail.online import (
-    STATE_DIR,
-    Collector,
-    OnlineRun,
-    RunRNG,
-    SignalCheckpointer,
-    TrainContext,
-    find_train_context,
-    resolve_task,
-    resume_run,
-    save_state,
-    tune_allocator,
-)
-from lerobot_sd2ail.pedr import ExpertReplay, PrioritizedBuffer
+from lerobot_sd2ail.online import OnlineRun
 from lerobot_sd2ail.preflight import check_env_fits
+from lerobot_sd2ail.process import apply_training_settings
 from lerobot_sd2ail.pseudo_experts import synthesize
-from lerobot_sd2ail.replay import AgentReplay
 from lerobot_sd2ail.sac import SAC
+from lerobot_sd2ail.synthetic import to_model_space
 
 logger = logging.getLogger(__name__)
 
 
+def load_checked(model: PreTrainedPolicy, model_file: str, map_location: str) -> PreTrainedPolicy:
+    """Strict loading: a corrupted file, non-finite weights, an env of other dims or another config's: one error."""
+    try:
+        state = load_file(model_file, device=map_location)
+    except Exception as e:  # safetensors raises its own error types
+        raise CheckpointError(f"corrupted sd2ail checkpoint {model_file}: {e}") from e
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise CheckpointError(f"sd2ail checkpoint {model_file} has non-finite values in {bad[:5]}")
+    check_env_fits(model.config, state, model_file)
+    expected = model.state_dict()
+    missing, unexpected = sorted(expected.keys() - state.keys()), sorted(state.keys() - expected.keys())
+    shapes = [k for k in expected.keys() & state.keys() if expected[k].shape != state[k].shape]
+    if missing or unexpected or shapes:
+        raise CheckpointError(
+            f"sd2ail checkpoint {model_file} does not fit its config.json: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}, shape mismatch {shapes[:5]}"
+        )
+    model.load_state_dict(state, strict=True)
+    return model
+
+
+@internals.loads_with(load_checked)  # strict, checked loading of model.safetensors
 class SD2AILPolicy(PreTrainedPolicy):
     """SD2AIL (Li et al., 2025): adversarial imitation with a diffusion discriminator, pseudo-experts and PEDR."""
 
@@ -59,10 +77,11 @@ class SD2AILPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self._context: TrainContext | None = find_train_context()
-        self._dataset_meta = dataset_meta
+        self.train_context: TrainContext | None = find_train_context()
+        self.dataset_meta: LeRobotDatasetMetadata | None = dataset_meta
+        self.online_run: OnlineRun | None = None  # built at the first update inside lerobot-train
         if dataset_meta is not None:
-            resolve_task(config, self._context, dataset_meta)
+            resolve_task(config, self.train_context, dataset_meta)
         self._experts = self._load_experts() if dataset_meta is not None else None  # validated before training
         obs_dim, action_dim = config.obs_dim, config.action_dim
         low = torch.tensor(config.action_low or [-1.0] * action_dim, dtype=torch.float32)
@@ -85,8 +104,6 @@ class SD2AILPolicy(PreTrainedPolicy):
             )
             if config.discriminator_type == "diffusion":
                 self.discriminator.diffusion.inference_dtype = self._inference_dtype()
-        self._run: OnlineRun | None = None
-        self._analysis = TrainingAnalysis()
         self._pseudo_seed = None
         if dataset_meta is not None and config.pseudo_seed_dataset:
             if self._resuming:
@@ -95,18 +112,21 @@ class SD2AILPolicy(PreTrainedPolicy):
             else:  # validated before training
                 self._pseudo_seed = load_pseudo_seed(self)
 
-    def _load_experts(self):
+    def _load_experts(self) -> ExpertArrays:
         """The validated expert frames of the selected episodes (--policy.expert_episodes, else --dataset.episodes)."""
-        from lerobot_sd2ail.datasets import load_expert_arrays
+        cfg, meta = self.config, self.dataset_meta
+        return load_expert_arrays(meta.repo_id, meta.root, self.expert_episodes, cfg.env_task, cfg.env_task_kwargs)
 
-        cfg, ctx, meta = self.config, self._context, self._dataset_meta
-        episodes = cfg.expert_episodes if cfg.expert_episodes is not None else (ctx.episodes if ctx else None)
-        return load_expert_arrays(meta.repo_id, meta.root, episodes, cfg.env_task, cfg.env_task_kwargs)
+    @property
+    def expert_episodes(self) -> list[int] | None:
+        """The expert episodes of the run: --policy.expert_episodes, else lerobot-train's --dataset.episodes."""
+        if self.config.expert_episodes is not None:
+            return self.config.expert_episodes
+        return self.train_context.episodes if self.train_context is not None else None
 
     @property
     def _resuming(self) -> bool:
-        """In `lerobot-train --resume=true`: stats, buffers, pseudo-experts and env state come from the checkpoint."""
-        return self._context is not None and self._context.resume_dir is not None
+        return self.train_context is not None and self.train_context.resuming
 
     def _inference_dtype(self) -> torch.dtype | None:
         """bfloat16 for the no-grad diffusion passes when asked, or on 'auto' where the device has native bf16."""
@@ -166,40 +186,46 @@ class SD2AILPolicy(PreTrainedPolicy):
             groups.insert(0, disc)
         return groups
 
-    # ---------------------------------------------------------------- training
+    @torch.no_grad()
+    def explore(self, obs: np.ndarray) -> Tensor:
+        """a ~ pi(.|s) in [-1, 1] for one raw env observation (the observation moves to the device once)."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.obs_mean.device)
+        return self.sac.actor.sample(self.normalize_obs(obs_t)[None])[0][0]
+
+    # ---------------------------------------------------------------- training: one update
     def forward(self, batch: dict[str, Tensor] | None = None) -> tuple[Tensor, dict]:
-        """One SD2AIL update on batches from the in-memory buffers (lerobot-train's batch is not used)."""
-        run = self._run or self._start()
+        """One SD2AIL update on batches from the run's buffers (lerobot-train's batch is not used)."""
+        run = self.online_run or self._start_run()
         if run.signals is not None:
             run.signals.checkpoint_if_requested(self)
         with run.own_rng():
-            loss, metrics = self._update_losses(run)
-        ctx = self._context
+            loss, metrics = self._update(run)
+        ctx = self.train_context
         if run.signals is not None and run.lerobot_steps(self.config.env_steps_per_update) >= ctx.steps:
             run.signals.release()  # the last update
         return loss, metrics
 
-    def _update_losses(self, run: OnlineRun) -> tuple[Tensor, dict]:
+    def _update(self, run: OnlineRun) -> tuple[Tensor, dict]:
+        """Collect, then the losses of Algorithm 1: discriminator (real + pseudo experts vs agent), reward, SAC."""
         cfg = self.config
         run.did_update = False
         if cfg.behavior_cloning:
             _, x_e, _ = run.experts.sample(cfg.agent_batch_size, eta=0.0)
             loss = -self.sac.actor.log_prob(x_e[:, : cfg.obs_dim], x_e[:, cfg.obs_dim :]).mean()  # max log pi(a_E|s_E)
             run.updates += 1
-            return loss, self._log(run, {"loss_bc": loss.detach()})
-        self._collect(run)
+            return loss, run.log(cfg, {"loss_bc": loss.detach()}, None, self.normalize_obs)
+        run.collect(cfg.env_steps_per_update, cfg.warmup_steps, cfg.action_dim, self.explore)
         if run.collector.env_steps < cfg.warmup_steps or len(run.replay) < 2:
             zero = torch.zeros((), device=self.obs_mean.device, requires_grad=True)
-            return zero, self._log(run, {})
+            return zero, run.log(cfg, {}, None, self.normalize_obs)
         agent = run.replay.sample(cfg.agent_batch_size)
         obs, next_obs = self.normalize_obs(agent["obs"]), self.normalize_obs(agent["next_obs"])
         action = agent["action"]
-        metrics: dict[str, Tensor] = {}  # host floats only on log steps (see _log)
+        metrics: dict[str, Tensor] = {}  # host floats only on log steps (see OnlineRun.log)
         total = torch.zeros((), device=obs.device)
         x_agent = torch.cat([obs, action], dim=-1)
         if self.discriminator is not None and run.updates % cfg.disc_updates_every == 0:
-            loss_d = self._discriminator_loss(run, x_agent, metrics)
-            total = total + loss_d
+            total = total + self._discriminator_loss(run, x_agent, metrics)
         if cfg.reward_source == "env":
             reward = agent["env_reward"]
         else:
@@ -220,7 +246,7 @@ class SD2AILPolicy(PreTrainedPolicy):
             entropy=-log_pi.mean(),
         )
         rewards = None if cfg.reward_source == "env" else (reward, agent["env_reward"])
-        return total, self._log(run, metrics, rewards)
+        return total, run.log(cfg, metrics, rewards, self.normalize_obs)
 
     def _discriminator_loss(self, run: OnlineRun, x_agent: Tensor, metrics: dict[str, Tensor]) -> Tensor:
         """Weighted BCE on real and pseudo experts (PEDR weights), BCE on agent samples; refresh priorities."""
@@ -252,7 +278,7 @@ class SD2AILPolicy(PreTrainedPolicy):
 
     def update(self) -> None:
         """After lerobot-train's optimizer step: Polyak targets, then pseudo-experts from the updated model."""
-        run = self._run
+        run = self.online_run
         if run is None or not run.did_update:
             return
         self.sac.update_target()
@@ -260,76 +286,31 @@ class SD2AILPolicy(PreTrainedPolicy):
             with run.own_rng():
                 syn = synthesize(self.discriminator, self.config.num_generated_per_update, run.last_expert_batch,
                                  run.tau_conf, self.config.synthesis_start)
-            run.tau_conf = syn.tau_conf
-            admitted = syn.pseudo_experts
-            run.pseudo.add(admitted, syn.admitted_info(run.collector.env_steps // self.config.env_steps_per_update))
-            run.admitted = int(admitted.shape[0])
+            run.admit(syn, run.collector.env_steps // self.config.env_steps_per_update)
             run.last_expert_batch = None
 
     def eta(self) -> float:
         """PEDR importance exponent, annealed linearly from eta_start to eta_end over the run."""
-        cfg = self.config
-        horizon = cfg.eta_anneal_steps or (self._context.steps if self._context else None) or 1_000_000
-        frac = min(1.0, self._run.updates / max(horizon, 1)) if self._run else 0.0
+        cfg, ctx, run = self.config, self.train_context, self.online_run
+        horizon = cfg.eta_anneal_steps or (ctx.steps if ctx else None) or 1_000_000
+        frac = min(1.0, run.updates / max(horizon, 1)) if run else 0.0
         return cfg.eta_start + (cfg.eta_end - cfg.eta_start) * frac
 
-    @torch.no_grad()
-    def _collect(self, run: OnlineRun) -> None:
-        cfg = self.config
-        for _ in range(cfg.env_steps_per_update):
-            if run.collector.env_steps < cfg.warmup_steps:
-                action = torch.rand(cfg.action_dim) * 2.0 - 1.0
-            else:  # the observation moves to the device once, the action back once (the env steps on the host)
-                obs = torch.as_tensor(run.collector.obs, dtype=torch.float32, device=self.obs_mean.device)
-                action = self.sac.actor.sample(self.normalize_obs(obs)[None])[0][0]
-            run.collector.step(action.cpu().numpy(), run.replay)
-
-    def _start(self) -> OnlineRun:
-        """Build buffers and the env at the first update (after lerobot-train restored RNG state on resume)."""
-        cfg, ctx, meta = self.config, self._context, self._dataset_meta
-        if cfg.torch_threads:
-            torch.set_num_threads(cfg.torch_threads)
-        tune_allocator()
-        self._compile(ctx.steps if ctx else 0)
-        if meta is None:
+    # ---------------------------------------------------------------- training: start, save, push
+    def _start_run(self) -> OnlineRun:
+        """Build the online run at the first update (after lerobot-train restored RNG state on resume)."""
+        cfg, ctx = self.config, self.train_context
+        if self.dataset_meta is None:
             raise ValueError("sd2ail training needs the expert dataset's metadata (make_policy(..., ds_meta=...))")
+        apply_training_settings(cfg.torch_threads, cfg.tune_allocator)
+        self._compile(ctx.steps if ctx else 0)
         arrays, self._experts = self._experts if self._experts is not None else self._load_experts(), None
         if cfg.normalize_observations and not self._resuming:
             self._fit_obs_normalisation(arrays.observations)
-        device = self.obs_mean.device  # every buffer lives where the policy does (--policy.device)
-        x = self.model_input(arrays.observations, arrays.actions)
-        trajectories = [x[start:end] for start, end in arrays.episode_bounds]
-        experts = ExpertReplay(trajectories, cfg.zeta, cfg.priority_eps, cfg.use_pedr and not cfg.behavior_cloning)
-        online = not cfg.behavior_cloning
-        replay = AgentReplay(cfg.replay_capacity, cfg.obs_dim, cfg.action_dim, device) if online else None
-        pseudo = None
-        if cfg.uses_pseudo_experts:
-            pseudo = PrioritizedBuffer(
-                cfg.pseudo_buffer_capacity, x.shape[1], cfg.zeta, cfg.priority_eps, cfg.use_pedr, info_dim=2,
-                device=device,
-            )
-            if self._pseudo_seed is not None:
-                from lerobot_sd2ail.synthetic import to_model_space
-
-                pseudo.add(*to_model_space(self, self._pseudo_seed))
-                logger.info("sd2ail: seeded %d pseudo-experts from %s", len(pseudo), cfg.pseudo_seed_dataset)
-        collector = None
-        if online:
-            collector = Collector(cfg.env_task, cfg.env_task_kwargs, ctx.seed if ctx else None, cfg.ignore_terminations,
-                                  cfg.fallen_tail_steps)
-        signals = SignalCheckpointer(ctx) if ctx is not None else None
-        seed = ctx.seed if ctx is not None and ctx.seed is not None else 0
-        run = OnlineRun(experts, replay, pseudo, collector, signals, RunRNG.seeded(seed, device), tau_conf=cfg.tau_init)
-        logger.info(
-            "sd2ail: %d expert trajectories (%d frames) of %s; variant: %s",
-            len(trajectories), x.shape[0], cfg.env_task, cfg.variant,
-        )
-        if self._resuming:
-            resume_run(run, ctx.resume_dir / STATE_DIR)
-            logger.info("sd2ail: resumed buffers and env state from %s", ctx.resume_dir / STATE_DIR)
-        run.log_clock = (time.perf_counter(), run.collector.env_steps if online else run.updates)  # the rate's origin
-        self._run = run
-        return run
+        x = self.model_input(arrays.observations, arrays.actions)  # on the policy's device: so is every buffer
+        seed = to_model_space(self, self._pseudo_seed) if self._pseudo_seed is not None else None
+        self.online_run = OnlineRun.start(cfg, ctx, [x[start:end] for start, end in arrays.episode_bounds], seed)
+        return self.online_run
 
     def _compile(self, steps: int) -> None:
         """torch.compile the diffusion passes where `compile_model` asks for it (None: runs of COMPILE_MIN_UPDATES+)."""
@@ -349,67 +330,11 @@ class SD2AILPolicy(PreTrainedPolicy):
         self.obs_mean.copy_(obs.mean(dim=0))
         self.obs_std.copy_(obs.std(dim=0, correction=0).clamp(min=self.config.obs_std_floor))
 
-    def _log(
-        self, run: OnlineRun, metrics: dict[str, Tensor | float], rewards: tuple[Tensor, Tensor] | None = None
-    ) -> dict[str, float]:
-        """Add run counters to the step's metrics; every `log_freq` updates add the analysis metrics and print a line.
-
-        The update's tensor metrics become host floats on the CPU and, elsewhere, on log steps only: between them a
-        GPU run returns just the counters, so no update waits for the device. `rewards`: (surrogate, env) reward of
-        the update's agent batch, for reward_env_corr.
-        """
-        freq, cfg = self.config.log_freq, self.config
-        log_step = bool(freq and run.updates and run.updates % freq == 0 and (run.did_update or cfg.behavior_cloning))
-        if log_step or self.obs_mean.device.type == "cpu":
-            metrics = {k: float(v) for k, v in metrics.items()}
-        else:
-            metrics = {k: v for k, v in metrics.items() if not isinstance(v, Tensor)}
-        if (c := run.collector) is not None:
-            metrics.update(env_steps=c.env_steps, episodes=c.episodes, train_episode_return=c.last_return)
-        if run.pseudo is not None:
-            metrics.update(tau=run.tau_conf, pseudo_buffer=len(run.pseudo), pseudo_admitted=run.admitted)
-            metrics["pseudo_admission_rate"] = run.admitted / self.config.num_generated_per_update
-        if log_step:
-            now, steps = time.perf_counter(), metrics.get("env_steps", run.updates)
-            rate = (steps - run.log_clock[1]) / max(now - run.log_clock[0], 1e-9)
-            run.log_clock = (now, steps)
-            metrics["env_steps_per_s"] = rate
-            if self.obs_mean.device.type == "cuda":
-                metrics["cuda_peak_mib"] = torch.cuda.max_memory_allocated(self.obs_mean.device) / 2**20
-            metrics.update(self._analysis.metrics(run, rewards, self.config.warmup_steps, self.normalize_obs))
-            line = " ".join(f"{k}={v if isinstance(v, int) else f'{v:.4g}'}" for k, v in sorted(metrics.items()))
-            logger.info("sd2ail %s", line)  # counters exactly, everything else to 4 significant digits
-        return metrics
-
-    @classmethod
-    def _load_as_safetensor(
-        cls, model: PreTrainedPolicy, model_file: str, map_location: str, strict: bool
-    ) -> PreTrainedPolicy:
-        """Always strict: a corrupted file, non-finite weights, an env of other dims or another config's: one error."""
-        try:
-            state = load_file(model_file, device=map_location)
-        except Exception as e:  # safetensors raises its own error types
-            raise CheckpointError(f"corrupted sd2ail checkpoint {model_file}: {e}") from e
-        bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
-        if bad:
-            raise CheckpointError(f"sd2ail checkpoint {model_file} has non-finite values in {bad[:5]}")
-        check_env_fits(model.config, state, model_file)
-        expected = model.state_dict()
-        missing, unexpected = sorted(expected.keys() - state.keys()), sorted(state.keys() - expected.keys())
-        shapes = [k for k in expected.keys() & state.keys() if expected[k].shape != state[k].shape]
-        if missing or unexpected or shapes:
-            raise CheckpointError(
-                f"sd2ail checkpoint {model_file} does not fit its config.json: missing {missing[:5]}, "
-                f"unexpected {unexpected[:5]}, shape mismatch {shapes[:5]}"
-            )
-        model.load_state_dict(state, strict=True)
-        return model
-
     def _save_pretrained(self, save_directory: Path) -> None:
         """Weights and config; inside a lerobot-train checkpoint also the buffers and env state (not uploaded)."""
         super()._save_pretrained(save_directory)
-        if self._run is not None and Path(save_directory).name == "pretrained_model":
-            save_state(Path(save_directory).parent / STATE_DIR, *self._run.state_dict())
+        if self.online_run is not None and internals.is_training_checkpoint(save_directory):
+            self.online_run.save(Path(save_directory).parent)
         write_checkpoint_extras(self, Path(save_directory))
 
     def generate_model_card(

@@ -2,41 +2,35 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from torch import Tensor
 
+from lerobot_sd2ail import internals
 from lerobot_sd2ail.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
     from lerobot.configs.policies import PreTrainedConfig
 
-    from lerobot_sd2ail.online import TrainContext
-
 
 def find_env_dims() -> tuple[str | None, int, int] | None:
     """(task, observation.state dim, action dim) of the env of the lerobot-train / lerobot-eval call up the stack."""
-    from lerobot.envs.configs import EnvConfig
     from lerobot.envs.utils import env_to_policy_features
     from lerobot.utils.constants import ACTION, OBS_STATE
 
-    frame = sys._getframe(1)
-    while frame is not None:
-        env = getattr(frame.f_locals.get("cfg"), "env", None)
-        if isinstance(env, EnvConfig):
-            features = env_to_policy_features(env)
-            if OBS_STATE not in features or ACTION not in features:
-                return None
-            dims = (int(np.prod(features[OBS_STATE].shape)), int(np.prod(features[ACTION].shape)))
-            return getattr(env, "task", None), *dims
-        frame = frame.f_back
-    return None
+    env = internals.caller_env_config()
+    if env is None:
+        return None
+    features = env_to_policy_features(env)
+    if OBS_STATE not in features or ACTION not in features:
+        return None
+    dims = (int(np.prod(features[OBS_STATE].shape)), int(np.prod(features[ACTION].shape)))
+    return getattr(env, "task", None), *dims
 
 
-def check_dataset_selection(context: TrainContext | None) -> None:
+def check_dataset_selection(train_cfg: Any) -> None:
     """lerobot-train's `--dataset.root` and `--dataset.episodes`, checked before lerobot loads the dataset.
 
     Catches a dataset that is not on disk while the Hub is offline (HF_HUB_OFFLINE) and, for a dataset on disk, an
@@ -47,9 +41,9 @@ def check_dataset_selection(context: TrainContext | None) -> None:
     from lerobot.datasets.utils import INFO_PATH, load_info
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
-    if context is None or getattr(context.train_cfg, "dataset", None) is None:
+    if train_cfg is None or getattr(train_cfg, "dataset", None) is None:
         return
-    dataset = context.train_cfg.dataset
+    dataset = train_cfg.dataset
     if not isinstance(dataset.repo_id, str):
         return
     root = Path(dataset.root) if dataset.root else HF_LEROBOT_HOME / dataset.repo_id

@@ -1,4 +1,4 @@
-"""What data and Hub IO (`synthetic.py`, `hub.py`) read from a trained SD2AIL policy.
+"""What data and Hub IO (`synthetic.py`, `hub.py`) read from an SD2AIL policy.
 
 `SD2AILPolicy` (modeling_sd2ail.py) is the one implementation; the IO modules are typed against this interface so
 that the policy, which calls them from LeRobot's save and push hooks, is the only side that imports the other.
@@ -15,8 +15,9 @@ if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
+    from lerobot_sd2ail.context import TrainContext
     from lerobot_sd2ail.discriminator import DiffusionDiscriminator, MLPDiscriminator
-    from lerobot_sd2ail.online import OnlineRun, TrainContext
+    from lerobot_sd2ail.online import OnlineRun
 
 
 class TrainedPolicy(Protocol):
@@ -26,9 +27,14 @@ class TrainedPolicy(Protocol):
     discriminator: DiffusionDiscriminator | MLPDiscriminator | None
     obs_mean: Tensor
     obs_std: Tensor
-    _run: OnlineRun | None
-    _context: TrainContext | None
-    _dataset_meta: LeRobotDatasetMetadata | None
+    online_run: OnlineRun | None
+    train_context: TrainContext | None
+    dataset_meta: LeRobotDatasetMetadata | None
+
+    @property
+    def expert_episodes(self) -> list[int] | None:
+        """The expert episodes of the run (None: all)."""
+        ...
 
     def to_env_action(self, action: Tensor) -> Tensor:
         """[-1, 1] -> the env's action bounds."""

@@ -8,8 +8,6 @@ A dataset holds `observation.state` (raw scale), `action` (env bounds), `confide
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
@@ -19,12 +17,12 @@ import numpy as np
 import pyarrow.dataset as pads
 import torch
 from huggingface_hub import DatasetCard, DatasetCardData
-from lerobot.datasets import lerobot_dataset
 from lerobot.datasets.utils import load_info
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 from tqdm import tqdm
 
+from lerobot_sd2ail import internals
 from lerobot_sd2ail.datasets import (
     METADATA_PATH,
     DatasetValidationError,
@@ -36,7 +34,7 @@ from lerobot_sd2ail.datasets import (
     task_spaces,
     validate_expert_dataset,
 )
-from lerobot_sd2ail.online import tune_allocator
+from lerobot_sd2ail.process import tune_allocator
 from lerobot_sd2ail.pseudo_experts import synthesize
 
 if TYPE_CHECKING:
@@ -86,14 +84,11 @@ def to_model_space(policy: TrainedPolicy, data: PseudoExperts) -> tuple[Tensor, 
 
 def buffer_contents(policy: TrainedPolicy) -> PseudoExperts | None:
     """The run's pseudo-expert buffer, oldest sample first (None when there is no run or it is empty)."""
-    run = policy._run
-    buffer = run.pseudo if run is not None else None
-    if buffer is None or len(buffer) == 0:
+    contents = policy.online_run.pseudo_contents() if policy.online_run is not None else None
+    if contents is None:
         return None
-    start = buffer.pos if buffer.count == buffer.capacity else 0
-    order = (torch.arange(buffer.count) + start) % buffer.capacity
-    info = buffer.info[order]
-    return from_model_space(policy, buffer.data[order], info[:, 0], info[:, 1])
+    rows, info = contents
+    return from_model_space(policy, rows, info[:, 0], info[:, 1])
 
 
 @torch.no_grad()
@@ -154,21 +149,6 @@ def _range(values: np.ndarray, mean: bool) -> dict[str, float]:
     return stats | ({"mean": float(values.astype(np.float64).mean())} if mean else {})
 
 
-@contextmanager
-def state_only_writes() -> Iterator[None]:
-    """Skip LeRobot's per-frame `embed_images` pass while writing a dataset without image features.
-
-    LeRobot 0.4.4 maps every frame of every saved episode through `embed_images` (~3 ms a frame: 5 minutes for 100k
-    frames), where it returns the rows unchanged when there are no images; the parquet files are the same without it.
-    """
-    original = lerobot_dataset.embed_images
-    lerobot_dataset.embed_images = lambda dataset: dataset
-    try:
-        yield
-    finally:
-        lerobot_dataset.embed_images = original
-
-
 def write_pseudo_expert_dataset(
     data: PseudoExperts,
     repo_id: str,
@@ -196,7 +176,8 @@ def write_pseudo_expert_dataset(
                 CONFIDENCE: _range(data.confidence, mean=True), GENERATED_AT: _range(data.generated_at_step, False),
                 "frames_are_independent_samples": True}
     metadata_text = json.dumps(metadata, indent=2) + "\n"
-    with new_lerobot_dataset(repo_id, fps, _features(obs_dim, act_dim), root) as dataset, state_only_writes():
+    features = _features(obs_dim, act_dim)
+    with new_lerobot_dataset(repo_id, fps, features, root) as dataset, internals.without_image_embedding():
         columns = {OBS_STATE: data.observations, ACTION: data.actions, CONFIDENCE: data.confidence.reshape(-1, 1),
                    GENERATED_AT: data.generated_at_step.reshape(-1, 1)}
         for start in range(0, n, FRAMES_PER_EPISODE):

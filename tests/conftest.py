@@ -62,7 +62,7 @@ def hopper_demos(tmp_path_factory) -> Path:
     from lerobot_sd2ail.cli import main
 
     root = tmp_path_factory.mktemp("demos") / "hopper"
-    argv = ["record", "--policy", "expert_policies:hopper_tanh", "--task", "Hopper-v5", "--episodes", "4",
+    argv = ["record", "--policy.path", "expert_policies:hopper_tanh", "--task", "Hopper-v5", "--episodes", "4",
             "--seed", "0", "--max-steps", "60", "--repo-id", DEMO_REPO_ID, "--root", str(root)]
     assert main(argv) == 0
     return root

@@ -12,6 +12,7 @@ from lerobot.policies.factory import make_policy
 from lerobot_sd2ail import analysis
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
+from lerobot_sd2ail.run_metrics import TrainingAnalysis
 
 RNG = np.random.default_rng(0)
 
@@ -111,7 +112,7 @@ def train(policy: SD2AILPolicy, steps: int, check=None) -> list[dict]:
 
 def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos):
     def check(policy: SD2AILPolicy, metrics: dict) -> None:
-        run = policy._run
+        run = policy.online_run
         is_log_step = run.did_update and run.updates % 5 == 0
         assert ("reward_env_corr" in metrics) == is_log_step and ("fd_random_real" in metrics) == is_log_step
         if not is_log_step:
@@ -130,10 +131,11 @@ def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos
     policy = make_policy_for(hopper_demos)
     train(policy, 40, check)
     assert len(checked) >= 3
-    run, rng = policy._run, (torch.get_rng_state(), np.random.get_state()[1].copy())
+    run, rng = policy.online_run, (torch.get_rng_state(), np.random.get_state()[1].copy())
     buffers = run.state_dict()[0]
     warmup, normalize = policy.config.warmup_steps, policy.normalize_obs
-    analysis.TrainingAnalysis().metrics(run, None, warmup, normalize)  # draws no random numbers, changes no buffer
+    buffers_of_run = (run.experts, run.pseudo, run.replay, run.collector.env_steps)
+    TrainingAnalysis().metrics(*buffers_of_run, None, warmup, normalize)  # draws no random numbers, changes no buffer
     assert torch.equal(torch.get_rng_state(), rng[0]) and (np.random.get_state()[1] == rng[1]).all()
     assert all(torch.equal(v, run.state_dict()[0][k]) for k, v in buffers.items())
     sac = [m for m in train(make_policy_for(hopper_demos, reward_source="env"), 30) if "env_steps_per_s" in m]

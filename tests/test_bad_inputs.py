@@ -58,7 +58,7 @@ def d4rl(tmp: Path, change=None) -> list[str]:
 
 
 def record(policy: str, *extra: str) -> callable:
-    return lambda tmp: ["record", "--policy", policy, "--episodes", "1", *extra, *out(tmp)]
+    return lambda tmp: ["record", "--policy.path", policy, "--episodes", "1", *extra, *out(tmp)]
 
 
 def synthesize(*extra: str) -> callable:
@@ -120,8 +120,8 @@ CLI_CASES = {
                   "argument --keep-best: must be an integer >= 1, got 0"),
     # record
     "bad policy spec": (record("no_such_thing"), 2,
-                        "error: --policy no_such_thing is neither a checkpoint folder nor module:function"),
-    "missing module": (record("no_such_module:act"), 2, "error: --policy no_such_module:act: no module named "
+                        "error: --policy.path no_such_thing is neither a checkpoint folder nor module:function"),
+    "missing module": (record("no_such_module:act"), 2, "error: --policy.path no_such_module:act: no module named "
                                                         "'no_such_module'"),
     "wrong action shape": (record(f"{__name__}:four_dim_policy"), 2,
                            "error: policy returned an action of shape (4,) and dtype float64 at episode 0 step 0 "
@@ -133,9 +133,9 @@ CLI_CASES = {
                    "action[1] = 5, bounds [-1, 1] (--clip-actions clips actions to the bounds)"),
     "no deterministic": (record(POLICY, "--deterministic"), 2,
                          f"error: --deterministic: {POLICY} takes no 'deterministic' argument"),
-    "zero episodes": (lambda tmp: ["record", "--policy", POLICY, "--episodes", "0", *out(tmp)], 2,
+    "zero episodes": (lambda tmp: ["record", "--policy.path", POLICY, "--episodes", "0", *out(tmp)], 2,
                       "argument --episodes: must be an integer >= 1, got 0"),
-    "text episodes": (lambda tmp: ["record", "--policy", POLICY, "--episodes", "two", *out(tmp)], 2,
+    "text episodes": (lambda tmp: ["record", "--policy.path", POLICY, "--episodes", "two", *out(tmp)], 2,
                       "argument --episodes: must be an integer >= 1, got 'two'"),
     "negative seed": (record(POLICY, "--seed", "-1"), 2, "argument --seed: must be an integer >= 0, got -1"),
     # synthesize

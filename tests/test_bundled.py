@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_sd2ail.cli import load_policy
 from lerobot_sd2ail.datasets import read_sd2ail_metadata, validate_expert_dataset
 from lerobot_sd2ail.envs import make_task_env
+from lerobot_sd2ail.recording import load_policy
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 BUNDLED = [  # (task, expert checkpoint, demonstrations, target return)

@@ -79,7 +79,7 @@ def output_args(root: Path, task: str = TASK) -> list[str]:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("record") / "hopper"
-    argv = ["record", "--policy", POLICY, "--episodes", "3", "--seed", "0", "--max-steps", str(MAX_STEPS)]
+    argv = ["record", "--policy.path", POLICY, "--episodes", "3", "--seed", "0", "--max-steps", str(MAX_STEPS)]
     assert main(argv + output_args(root)) == 0
     return root
 
@@ -142,7 +142,8 @@ def test_validate_expert_dataset_errors(recorded: Path, kwargs: dict, message: s
 
 
 def test_record_deterministic(tmp_path: Path, capsys):
-    argv = ["record", "--policy", f"{__name__}:noisy_policy", "--episodes", "1", "--max-steps", "10", "--deterministic"]
+    argv = ["record", "--policy.path", f"{__name__}:noisy_policy", "--episodes", "1", "--max-steps", "10",
+            "--deterministic"]
     code, _ = run_cli(argv + output_args(tmp_path / "ds"), capsys)
     assert code == 0
     np.testing.assert_array_equal(frames(tmp_path / "ds")["action"], replay(tanh_policy, 1, 0, 10)["action"])
@@ -231,7 +232,7 @@ def tiny_sac_checkpoint(path: Path) -> Path:
 
 def test_record_from_a_lerobot_checkpoint(tmp_path: Path, capsys):
     checkpoint = tiny_sac_checkpoint(tmp_path / "checkpoint")
-    argv = ["record", "--policy", str(checkpoint), "--episodes", "2", "--seed", "3", "--max-steps", "10"]
+    argv = ["record", "--policy.path", str(checkpoint), "--episodes", "2", "--seed", "3", "--max-steps", "10"]
     code, _ = run_cli(argv + output_args(tmp_path / "ds"), capsys)
     assert code == 0
     policy = get_policy_class("sac").from_pretrained(checkpoint)
@@ -254,7 +255,7 @@ def test_existing_output_folder_is_refused_untouched(tmp_path: Path, capsys):
     root = tmp_path / "ds"
     root.mkdir()
     (root / "keep.txt").write_text("mine")
-    argv = ["record", "--policy", POLICY, "--episodes", "1"] + output_args(root)
+    argv = ["record", "--policy.path", POLICY, "--episodes", "1"] + output_args(root)
     code, err = run_cli(argv, capsys)
     assert code == 2 and err.strip() == f"error: output folder {root} already exists; choose a new --root"
     assert [p.name for p in root.iterdir()] == ["keep.txt"] and (root / "keep.txt").read_text() == "mine"
@@ -287,7 +288,7 @@ def strong_noisy_policy(observation: np.ndarray) -> np.ndarray:
 
 
 def test_record_clip_actions_steps_and_stores_the_clipped_action(tmp_path: Path, capsys):
-    argv = ["record", "--policy", f"{__name__}:strong_noisy_policy", "--episodes", "1", "--max-steps", "10",
+    argv = ["record", "--policy.path", f"{__name__}:strong_noisy_policy", "--episodes", "1", "--max-steps", "10",
             "--clip-actions"]
     code, _ = run_cli(argv + output_args(tmp_path / "ds"), capsys)
     assert code == 0

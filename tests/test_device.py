@@ -12,7 +12,7 @@ from test_policy import make, train_steps
 from torch import Tensor
 
 from lerobot_sd2ail.diffusion import GaussianDiffusion
-from lerobot_sd2ail.online import RunRNG
+from lerobot_sd2ail.run_state import RunRNG
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 DEVICES = ["cpu", pytest.param("cuda", marks=CUDA)]
@@ -33,7 +33,7 @@ def run_tensors(run) -> dict[str, Tensor]:
 def test_every_training_tensor_lives_on_the_policy_device(hopper_demos, device):
     policy = make(hopper_demos, device=device, log_freq=5)  # log steps run the analyses on the device too
     _, metrics = train_steps(policy, 29)
-    run = policy._run
+    run = policy.online_run
     assert run.updates == 10 and len(run.pseudo) > 0 and len(run.replay) == 29  # the last update is a log step
     placed = {**run_tensors(run), **dict(policy.named_parameters()), **dict(policy.named_buffers())}
     wrong = {name: str(t.device) for name, t in placed.items() if t.device.type != device}

@@ -88,7 +88,7 @@ def test_unknown_task_is_a_clear_error():
 
 @pytest.mark.parametrize("ignore_terminations", [False, True])
 def test_collector_termination_semantics(ignore_terminations: bool):
-    from lerobot_sd2ail.online import Collector
+    from lerobot_sd2ail.collector import Collector
     from lerobot_sd2ail.replay import AgentReplay
 
     collector = Collector("Hopper-v5", {}, seed=0, ignore_terminations=ignore_terminations)
@@ -106,7 +106,7 @@ def test_collector_termination_semantics(ignore_terminations: bool):
 
 
 def test_fallen_tail_ends_an_episode_k_steps_after_its_first_fall_as_a_truncation():
-    from lerobot_sd2ail.online import Collector
+    from lerobot_sd2ail.collector import Collector
     from lerobot_sd2ail.replay import AgentReplay
 
     k = 25
@@ -166,16 +166,17 @@ def test_mujoco_gl_is_chosen_by_platform(environ, system, expected):
 
 
 def test_task_spaces_come_from_one_env_per_task_and_kwargs():
-    from lerobot_sd2ail.datasets import task_info
+    from lerobot_sd2ail.datasets import task_spaces as dataset_spaces
     from lerobot_sd2ail.envs import _task_spaces, task_spaces
 
     reference = gym.make("Pusher-v5")
     _task_spaces.cache_clear()
     spaces = task_spaces("Pusher-v5")
-    assert (spaces.obs_dim, spaces.act_dim, spaces.fps) == (23, 7, 20) == task_info("Pusher-v5")
+    assert (spaces.obs_dim, spaces.act_dim, spaces.fps) == (23, 7, 20)
+    assert dataset_spaces("Pusher-v5").low.shape == (7,)
     assert spaces.action == reference.action_space and spaces.observation == reference.observation_space
     cfg = MujocoEnv(task="Pusher-v5", render_every=0)
     assert cfg.fps == 20 and cfg.features["action"].shape == (7,) and cfg.features["agent_pos"].shape == (23,)
-    assert _task_spaces.cache_info().misses == 1  # task_spaces, task_info and MujocoEnv read one env
+    assert _task_spaces.cache_info().misses == 1  # both task_spaces and MujocoEnv read one env
     assert task_spaces("Ant-v5", {"include_cfrc_ext_in_observation": False}).obs_dim == 27
     assert task_spaces("Ant-v5", {"include_cfrc_ext_in_observation": True}).obs_dim == 105

@@ -66,6 +66,31 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
+# Each module's layer: a module imports from its own layer or lower ones only. lerobot enters through the policy's
+# hooks (forward, update, save, push), so the LeRobot policy class assembles training and IO, which see it through
+# `protocols.TrainedPolicy` only.
+LAYERS = {
+    "base": ["errors", "internals", "compilation", "process"],
+    "algorithm": ["analysis", "diffusion", "discriminator", "pseudo_experts", "pedr", "sac", "replay"],
+    "tasks and data": ["envs", "datasets"],
+    "LeRobot config": ["configuration_sd2ail", "processor_sd2ail", "preflight"],
+    "training": ["context", "collector", "run_metrics", "run_state", "signals", "online"],
+    "IO": ["protocols", "synthetic", "hub", "recording", "converters"],
+    "LeRobot policy": ["modeling_sd2ail", ""],
+    "tools": ["cli", "bench", "bench_report"],
+}
+RANK = {".".join(filter(None, [PACKAGE, m])): rank for rank, mods in enumerate(LAYERS.values()) for m in mods}
+
+
+def test_every_module_imports_from_its_layer_or_below():
+    graph = import_graph()
+    assert set(graph) == set(RANK), f"modules without a layer: {sorted(set(graph) - set(RANK))}"
+    names = list(LAYERS)
+    upward = [f"{m} ({names[RANK[m]]}) imports {d} ({names[RANK[d]]})"
+              for m, deps in sorted(graph.items()) for d in sorted(deps) if RANK[d] > RANK[m]]
+    assert not upward, "imports against the layers:\n" + "\n".join(upward)
+
+
 def test_the_package_has_no_import_circle():
     graph = import_graph()
     assert len(graph) > 15, sorted(graph)  # every module was read

@@ -91,7 +91,7 @@ def test_gradient_isolation(hopper_demos):
     train_steps(policy, 25)  # past warm-up: builds buffers
     policy.zero_grad(set_to_none=True)
     metrics: dict = {}
-    loss_d = policy._discriminator_loss(policy._run, torch.cat([obs, act], -1), metrics)
+    loss_d = policy._discriminator_loss(policy.online_run, torch.cat([obs, act], -1), metrics)
     loss_d.backward()
     assert all(g is None for g in grads(sac))
     assert all(g is not None for g in grads(policy.discriminator))
@@ -220,18 +220,19 @@ def test_corrupted_or_mismatched_checkpoints_fail_clearly(hopper_demos, tmp_path
 
 def test_an_analysis_metric_that_cannot_be_computed_is_left_out(hopper_demos):
     """One expert frame gives no covariance: the Fréchet distances are missing, the correlation and training go on."""
-    from lerobot_sd2ail.analysis import TrainingAnalysis
+    from lerobot_sd2ail.run_metrics import TrainingAnalysis
 
     policy = make(hopper_demos, expert_episodes=[0])
     train_steps(policy, 25)  # past the 20-step warm-up
-    run = policy._run
+    run = policy.online_run
     (buffer,) = run.experts.buffers
     buffer.count = 1
     rewards = (torch.tensor([0.0, 1.0, 2.0]), torch.tensor([0.0, 2.0, 4.0]))
-    metrics = TrainingAnalysis().metrics(run, rewards, 20, policy.normalize_obs)
+    buffers = (run.experts, run.pseudo, run.replay, run.collector.env_steps)
+    metrics = TrainingAnalysis().metrics(*buffers, rewards, 20, policy.normalize_obs)
     assert metrics == {"reward_env_corr": pytest.approx(1.0)}
     constant = (torch.ones(3), torch.tensor([0.0, 2.0, 4.0]))  # no correlation is defined
-    assert TrainingAnalysis().metrics(run, constant, 20, policy.normalize_obs) == {}
+    assert TrainingAnalysis().metrics(*buffers, constant, 20, policy.normalize_obs) == {}
 
 
 def test_lerobots_factory_gives_the_plugins_processors_and_they_pass_raw_values(hopper_demos):

@@ -14,9 +14,9 @@ from lerobot.policies.factory import make_policy
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_sd2ail.cli import main
+from lerobot_sd2ail.collector import Collector
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.online import Collector
 from lerobot_sd2ail.replay import AgentReplay
 
 PENDULUM, PENDULUM_TASK = "test/pendulum_demos", "InvertedPendulum-v5"
@@ -61,8 +61,8 @@ def test_eta_anneals_linearly_from_eta_start_to_eta_end(hopper_demos):
     trainer = Trainer(policy)
     trainer.step()  # builds the run (warm-up: no update)
     expert_etas, pseudo_etas, reported = [], [], []
-    record_etas(policy._run.experts, expert_etas)
-    record_etas(policy._run.pseudo, pseudo_etas)
+    record_etas(policy.online_run.experts, expert_etas)
+    record_etas(policy.online_run.pseudo, pseudo_etas)
     for _ in range(29):
         reported += [m["eta"] for m in [trainer.step()] if "eta" in m]
     expected = [0.2 + 0.8 * min(1.0, k / 6) for k in range(11)]  # updates 0..10 after 20 warm-up steps
@@ -77,11 +77,11 @@ def test_the_discriminator_and_synthesis_run_every_disc_updates_every_updates(ho
     done = []
     for _ in range(19 + 9):  # 19 warm-up steps, then 9 updates
         before = [p.detach().clone() for p in policy.discriminator.parameters()]
-        tau = policy._run.tau_conf if policy._run else None
+        tau = policy.online_run.tau_conf if policy.online_run else None
         metrics = trainer.step()
-        if policy._run.did_update:
+        if policy.online_run.did_update:
             moved = any(not torch.equal(a, b) for a, b in zip(before, policy.discriminator.parameters(), strict=True))
-            done.append(("loss_discriminator" in metrics, moved, policy._run.tau_conf != tau))
+            done.append(("loss_discriminator" in metrics, moved, policy.online_run.tau_conf != tau))
     assert done == [(k % 3 == 0,) * 3 for k in range(9)]  # D loss, D weights, synthesis (tau from its real batch)
     assert all("loss_critic" in m for m in [trainer.step()])  # SAC updates every time
 
@@ -91,7 +91,7 @@ def test_each_update_collects_env_steps_per_update_env_steps(hopper_demos):
     trainer = Trainer(policy)
     for step in range(1, 13):
         metrics = trainer.step()
-        run = policy._run
+        run = policy.online_run
         assert metrics["env_steps"] == 3 * step == len(run.replay) and run.lerobot_steps(3) == step
     assert run.updates == 6  # steps 7..12: the first with more than the 20 warm-up env steps is step 7
     generated_at = run.pseudo.info[: len(run.pseudo), 1]
@@ -103,7 +103,7 @@ def test_each_update_collects_env_steps_per_update_env_steps(hopper_demos):
 def pendulum_demos(tmp_path_factory) -> Path:
     """3 recorded InvertedPendulum-v5 episodes of 40 steps whose env-scale actions are +-2."""
     root = tmp_path_factory.mktemp("pendulum") / "demos"
-    argv = ["record", "--policy", "expert_policies:pendulum_push", "--task", PENDULUM_TASK, "--episodes", "3",
+    argv = ["record", "--policy.path", "expert_policies:pendulum_push", "--task", PENDULUM_TASK, "--episodes", "3",
             "--seed", "0", "--max-steps", "40", "--repo-id", PENDULUM, "--root", str(root)]
     assert main(argv) == 0
     return root
@@ -133,7 +133,7 @@ def test_policy_actions_map_onto_the_env_bounds(pendulum_demos):
     assert policy.from_env_action(torch.tensor([[4.5], [-7.0]])).tolist() == [[1.0], [-1.0]]  # outside: clamped
     Trainer(policy).step()  # builds the expert buffers
     _, actions = recorded(pendulum_demos)
-    in_buffer = torch.cat([b.data[: b.count, 4:] for b in policy._run.experts.buffers])
+    in_buffer = torch.cat([b.data[: b.count, 4:] for b in policy.online_run.experts.buffers])
     np.testing.assert_allclose(in_buffer.numpy(), actions / 3.0, rtol=1e-6)
 
 
@@ -161,3 +161,35 @@ def test_predict_action_chunk_is_one_deterministic_env_scale_action(pendulum_dem
     assert chunk.shape == (5, 1, 1)
     torch.testing.assert_close(chunk[:, 0], 3.0 * torch.tanh(mean))
     assert torch.equal(policy.predict_action_chunk({OBS_STATE: obs}), chunk)
+
+
+@pytest.mark.parametrize("on_signal", [True, False])
+def test_checkpoint_on_signal_decides_whether_the_run_takes_sigint_and_sigterm(hopper_demos, on_signal: bool):
+    import signal
+    from types import SimpleNamespace
+
+    from lerobot_sd2ail.context import TrainContext
+    from lerobot_sd2ail.online import OnlineRun
+
+    policy = make(hopper_demos, checkpoint_on_signal=on_signal)
+    x = policy.model_input(np.zeros((5, policy.config.obs_dim)), np.zeros((5, policy.config.action_dim)))
+    context = TrainContext(50, 0, None, None, None, {}, None, 1, 0, SimpleNamespace())
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        run = OnlineRun.start(policy.config, context, [x])
+        taken = [signal.getsignal(s) != handlers[s] for s in handlers]
+        assert (run.signals is not None) is on_signal and taken == [on_signal, on_signal]
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+def test_tune_allocator_false_leaves_glibc_alone(monkeypatch, hopper_demos):
+    import lerobot_sd2ail.process as process
+
+    calls: list[str] = []
+    monkeypatch.setattr(process, "tune_allocator", lambda: calls.append("tuned"))
+    for tune in (False, True):
+        policy = make(hopper_demos, tune_allocator=tune, torch_threads=None)
+        Trainer(policy).step()
+    assert calls == ["tuned"]

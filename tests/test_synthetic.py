@@ -14,7 +14,7 @@ from conftest import DEMO_REPO_ID, local_files
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 
-from lerobot_sd2ail import synthetic
+from lerobot_sd2ail import internals, synthetic
 from lerobot_sd2ail.cli import main
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.datasets import DatasetValidationError
@@ -59,7 +59,7 @@ def test_state_only_writes_give_the_files_of_lerobots_own_writer(tmp_path, monke
     monkeypatch.setattr(synthetic, "FRAMES_PER_EPISODE", 500)  # three storage episodes
     provenance = {"generated_by": "a test", "source": "random numbers"}
     write_pseudo_expert_dataset(data, "local/fast", tmp_path / "fast", "Hopper-v5", {}, provenance)
-    monkeypatch.setattr(synthetic, "state_only_writes", contextlib.nullcontext)  # LeRobot's per-frame embed_images
+    monkeypatch.setattr(internals, "without_image_embedding", contextlib.nullcontext)  # lerobot embeds each frame
     write_pseudo_expert_dataset(data, "local/fast", tmp_path / "stock", "Hopper-v5", {}, provenance)
     fast, stock = local_files(tmp_path / "fast"), local_files(tmp_path / "stock")
     parquet = "data/chunk-000/file-000.parquet"

@@ -98,8 +98,9 @@ def test_record_from_the_checkpoint(trained: Path, tmp_path: Path):
     for name, flag in (("deterministic", ["--deterministic"]), ("sampled", [])):
         root = tmp_path / name
         out = subprocess.run(
-            [str(BIN / "lerobot-sd2ail"), "record", "--policy", str(model), "--task", "Hopper-v5", "--episodes", "1",
-             "--max-steps", "20", "--seed", "5", "--repo-id", "local/recorded", "--root", str(root), *flag],
+            [str(BIN / "lerobot-sd2ail"), "record", "--policy.path", str(model), "--task", "Hopper-v5",
+             "--episodes", "1", "--max-steps", "20", "--seed", "5", "--repo-id", "local/recorded",
+             "--root", str(root), *flag],
             env=ENV, capture_output=True, text=True, timeout=600,
         )
         assert out.returncode == 0, out.stderr[-4000:]
@@ -281,7 +282,7 @@ def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(tr
                                             ("[5]", False), ("{not json", False), (None, False)])
 def test_a_checkpoint_is_complete_only_with_a_readable_step_that_last_names(tmp_path: Path, text, complete):
     """What the signal handler relies on before keeping a checkpoint instead of rewriting it."""
-    from lerobot_sd2ail.online import is_complete_checkpoint
+    from lerobot_sd2ail.signals import is_complete_checkpoint
 
     checkpoint = tmp_path / "checkpoints" / "000005"
     (checkpoint / "training_state").mkdir(parents=True)
@@ -296,7 +297,8 @@ def test_a_signal_at_the_step_of_the_last_checkpoint_keeps_it_as_written(trained
     """Right after a save (or a resume) the state is that checkpoint's: a signal then must not rewrite it in place."""
     from types import SimpleNamespace
 
-    from lerobot_sd2ail.online import SignalCheckpointer, TrainContext, is_complete_checkpoint
+    from lerobot_sd2ail.context import TrainContext
+    from lerobot_sd2ail.signals import SignalCheckpointer, is_complete_checkpoint
 
     run = tmp_path / "run"
     shutil.copytree(trained, run, symlinks=True)
@@ -312,7 +314,7 @@ def test_a_signal_at_the_step_of_the_last_checkpoint_keeps_it_as_written(trained
         checkpointer = SignalCheckpointer(context)
         checkpointer._request(signal.SIGTERM, None)
         optimizer = preprocessor = postprocessor = None  # the locals of lerobot-train's loop that the saver reads
-        with caplog.at_level(logging.WARNING, "lerobot_sd2ail.online"), pytest.raises(SystemExit) as exited:
+        with caplog.at_level(logging.WARNING, "lerobot_sd2ail.signals"), pytest.raises(SystemExit) as exited:
             checkpointer.checkpoint_if_requested(policy=None)  # a save would fail on these None parts
         del optimizer, preprocessor, postprocessor
         assert exited.value.code == 128 + signal.SIGTERM
@@ -328,7 +330,8 @@ def test_signals_are_given_back_after_the_last_update():
     """lerobot-train's final save, eval and Hub push come after the last update: Ctrl-C / SIGTERM must work there."""
     from types import SimpleNamespace
 
-    from lerobot_sd2ail.online import SignalCheckpointer, TrainContext
+    from lerobot_sd2ail.context import TrainContext
+    from lerobot_sd2ail.signals import SignalCheckpointer
 
     def mine(signum, frame) -> None:
         raise AssertionError("not called")

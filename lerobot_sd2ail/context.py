@@ -1,0 +1,100 @@
+"""The lerobot-train run a policy is built in: its options, and the task they and the expert dataset name."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lerobot_sd2ail import internals
+from lerobot_sd2ail.datasets import dataset_task, read_sd2ail_metadata
+from lerobot_sd2ail.envs import task_spaces
+from lerobot_sd2ail.errors import ConfigError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainContext:
+    """What the policy needs from the lerobot-train run it lives in."""
+
+    steps: int
+    seed: int | None
+    episodes: list[int] | None
+    env_type: str | None
+    env_task: str | None
+    env_task_kwargs: dict
+    resume_dir: Path | None
+    batch_size: int
+    num_workers: int
+    train_cfg: Any  # lerobot TrainPipelineConfig (used for the signal-time checkpoint)
+
+    @property
+    def resuming(self) -> bool:
+        """In `lerobot-train --resume=true`: stats, buffers, pseudo-experts and env state come from the checkpoint."""
+        return self.resume_dir is not None
+
+
+def find_train_context() -> TrainContext | None:
+    """The options of the lerobot-train call that is building this policy, if any.
+
+    lerobot-train passes the policy only its own config and the dataset's metadata (all episodes); the user's
+    `--dataset.episodes`, `--env.task`, `--steps`, `--seed` and `--resume` are in its TrainPipelineConfig.
+    """
+    cfg = internals.train_pipeline_config()
+    if cfg is None:
+        return None
+    env = cfg.env
+    return TrainContext(
+        steps=cfg.steps,
+        seed=cfg.seed,
+        episodes=list(cfg.dataset.episodes) if cfg.dataset.episodes is not None else None,
+        env_type=env.type if env is not None else None,
+        env_task=env.task if env is not None else None,
+        env_task_kwargs=dict(getattr(env, "task_kwargs", {}) or {}),
+        resume_dir=Path(cfg.checkpoint_path) if cfg.resume and cfg.checkpoint_path else None,
+        batch_size=cfg.batch_size,
+        num_workers=cfg.num_workers,
+        train_cfg=cfg,
+    )
+
+
+def resolve_task(config, context: TrainContext | None, meta) -> None:
+    """Fill config.env_task / env_task_kwargs / action bounds and check that the dataset fits the env.
+
+    Order: --policy.env_task, then --env.task (with --env.type=mujoco), then the task recorded in the dataset.
+    """
+    env_task = context.env_task if context is not None and context.env_type == "mujoco" else None
+    env_kwargs = context.env_task_kwargs if env_task else {}
+    recorded = read_sd2ail_metadata(meta.root)
+    data_task, data_kwargs = dataset_task(Path(meta.root), recorded), dict((recorded or {}).get("task_kwargs") or {})
+    if config.env_task and env_task and config.env_task != env_task:
+        raise ConfigError(f"--policy.env_task={config.env_task} contradicts --env.task={env_task}")
+    task = config.env_task or env_task or data_task
+    if task is None:
+        raise ConfigError(
+            f"sd2ail cannot tell which env dataset '{meta.repo_id}' comes from: pass --env.type=mujoco "
+            "--env.task=<Gymnasium id> (or --policy.env_task=<id>), or record it with `lerobot-sd2ail record`"
+        )
+    kwargs = dict(config.env_task_kwargs or (env_kwargs if task == env_task else data_kwargs))
+    spaces = task_spaces(task, kwargs)
+    obs_dim, act_dim = spaces.obs_dim, spaces.act_dim
+    low, high = spaces.action.low.tolist(), spaces.action.high.tolist()
+    for name, have, want in (("observation.state", config.obs_dim, obs_dim), ("action", config.action_dim, act_dim)):
+        if have != want:
+            raise ConfigError(f"dataset '{meta.repo_id}' has {name} dim {have} but {task} expects dim {want}")
+    config.env_task, config.env_task_kwargs = task, kwargs
+    config.action_low, config.action_high = low, high
+    if context is None or config.behavior_cloning:
+        return
+    if context.steps * config.env_steps_per_update <= config.warmup_steps:
+        raise ConfigError(
+            f"--steps={context.steps} gives {context.steps * config.env_steps_per_update} env steps, not more than "
+            f"the {config.warmup_steps} random warm-up steps: no update would happen (lower --policy.warmup_steps)"
+        )
+    if context.batch_size > 1 or context.num_workers > 0:
+        logger.warning(
+            "sd2ail samples expert and agent batches from in-memory buffers; lerobot-train's dataloader batch is "
+            "unused and costs ~0.75 ms per frame: pass --batch_size=1 --num_workers=0 (the presets do)"
+        )
