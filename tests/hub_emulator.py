@@ -9,7 +9,7 @@ upload path of real new Hub repos cannot be exercised offline. `die_during(metho
 the connection mid-request and stop listening; `fail_once(method, path_part, status)` answers the next such request
 with that HTTP error and keeps serving; `answer(path_part, status, message)` gives an error answer to every such
 request (an expired token's 401, a 403, a 5xx outage) and `stall(path_part, seconds)` a late one (the client's
-time-outs).
+time-outs). The repositories themselves (commits, branches, tags, stored files) are modelled in tests/hub_storage.py.
 """
 
 from __future__ import annotations
@@ -21,40 +21,17 @@ import re
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import parse_qs, unquote, urlsplit
 
+from hub_storage import GITATTRIBUTES, HubHTTPError, Repo, StoredFile, is_lfs
+
 TOKEN = "hf_emulator_write_token"
 USER = "user"
-LFS_SUFFIXES = (".safetensors", ".parquet", ".bin", ".pt", ".mp4", ".npz", ".h5", ".hdf5", ".arrow")
-LFS_THRESHOLD = 10 * 1024 * 1024  # the Hub stores files above 10 MB in LFS whatever their name
-GITATTRIBUTES = "".join(f"*{s} filter=lfs diff=lfs merge=lfs -text\n" for s in LFS_SUFFIXES).encode()
 KINDS = {"models": "model", "datasets": "dataset"}
 PREFIX = {"model": "", "dataset": "datasets/"}
 REPO = r"(?P<repo>[\w.-]+/[\w.-]+)"
-
-
-class HubHTTPError(Exception):
-    """An error answer: status, the Hub's X-Error-Code and message."""
-
-    def __init__(self, status: int, message: str, code: str | None = None, extra: dict | None = None):
-        super().__init__(message)
-        self.status, self.message, self.code, self.extra = status, message, code, extra or {}
-
-
-@dataclass(frozen=True)
-class StoredFile:
-    content: bytes
-    lfs: bool
-
-    @property
-    def sha256(self) -> str:
-        return hashlib.sha256(self.content).hexdigest()
-
-    @property
-    def git_sha1(self) -> str:
-        return hashlib.sha1(b"blob %d\0" % len(self.content) + self.content).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -65,35 +42,6 @@ class Fault:
     status: int | None
     message: str = ""
     delay: float = 0.0
-
-
-@dataclass
-class Commit:
-    oid: str
-    message: str
-    files: dict[str, StoredFile]
-
-
-@dataclass
-class Repo:
-    kind: str
-    repo_id: str
-    private: bool
-    commits: dict[str, Commit] = field(default_factory=dict)
-    branches: dict[str, str] = field(default_factory=dict)
-    tags: dict[str, str] = field(default_factory=dict)
-
-    def resolve(self, revision: str) -> Commit:
-        oid = self.branches.get(revision) or self.tags.get(revision) or revision
-        if oid not in self.commits:
-            raise HubHTTPError(404, f"Invalid rev id: {revision}", "RevisionNotFound")
-        return self.commits[oid]
-
-    def commit(self, branch: str, files: dict[str, StoredFile], message: str) -> Commit:
-        oid = hashlib.sha1(f"{self.repo_id}:{len(self.commits)}:{message}".encode()).hexdigest()
-        self.commits[oid] = Commit(oid, message, files)
-        self.branches[branch] = oid
-        return self.commits[oid]
 
 
 class HubEmulator:
@@ -250,7 +198,7 @@ class HubEmulator:
         self._need_user(user)
         self._get(KINDS[kinds], repo, user).resolve(revision)
         files = [{"path": f["path"], "shouldIgnore": False,
-                  "uploadMode": "lfs" if _is_lfs(f["path"], f["size"]) else "regular"}
+                  "uploadMode": "lfs" if is_lfs(f["path"], f["size"]) else "regular"}
                  for f in json.loads(body)["files"]]
         return _json(200, {"files": files})
 
@@ -360,10 +308,6 @@ class HubEmulator:
         if stored.lfs:
             headers.update({"X-Linked-Etag": f'"{stored.sha256}"', "X-Linked-Size": str(len(stored.content))})
         return 200, headers, stored.content
-
-
-def _is_lfs(path: str, size: int) -> bool:
-    return path.endswith(LFS_SUFFIXES) or size > LFS_THRESHOLD
 
 
 def _json(status: int, payload: dict, content_type: str = "application/json") -> tuple[int, dict, bytes]:

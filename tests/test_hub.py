@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 from conftest import DEMO_REPO_ID, NETGUARD_LOG, local_files
-from hub_emulator import TOKEN, HubEmulator, Repo
+from hub_emulator import TOKEN, HubEmulator
+from hub_storage import Repo
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from safetensors.torch import load_file, save_file
 from test_train import TINY

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import local_files
-from hub_emulator import HubEmulator, Repo, StoredFile
+from hub_emulator import HubEmulator
+from hub_storage import Repo, StoredFile
 from test_hub import hub_env, run
 
 from lerobot_sd2ail.synthetic import PseudoExperts, write_pseudo_expert_dataset
