@@ -14,6 +14,7 @@ import os
 import re
 import runpy
 import shlex
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -138,17 +139,40 @@ def parse_lerobot(program: str, args: list[str], monkeypatch) -> object:
     return check()
 
 
+README = [c for c in COMMANDS if c.source.startswith("README.md")]
+QUICK = next(c for c in README if c.program == "lerobot-train" and "--output_dir=outputs/quick" in c.argv)
+SYNTHESIZE = next(c for c in README if c.argv[:2] == ("lerobot-sd2ail", "synthesize"))
+WRITTEN_BY = {QUICK: "checkpoints/last/pretrained_model/model.safetensors", SYNTHESIZE: "meta/info.json"}
+
+
 @pytest.fixture(scope="module")
 def outputs(tmp_path_factory) -> Path:
     """The temporary `outputs/`, holding a small real run of the README's main job (for commands that need a
-    checkpoint) and a small pseudo-expert dataset synthesised from it."""
+    checkpoint) and a small pseudo-expert dataset synthesised from it: QUICK and SYNTHESIZE, run as written."""
     out = tmp_path_factory.mktemp("outputs")
-    readme = [c for c in COMMANDS if c.source.startswith("README.md")]
-    quick = next(c for c in readme if c.program == "lerobot-train" and "--output_dir=outputs/quick" in c.argv)
-    run([str(BIN / "lerobot-train"), *resolved(quick, out)[1:], *TRAIN_SMALL])
-    synthesize = next(c for c in readme if c.argv[:2] == ("lerobot-sd2ail", "synthesize"))
-    run([str(BIN / "lerobot-sd2ail"), *resolved(synthesize, out)[1:], *SYNTHESIZE_SMALL])
+    run([str(BIN / "lerobot-train"), *resolved(QUICK, out)[1:], *TRAIN_SMALL], dict(QUICK.env))
+    run([str(BIN / "lerobot-sd2ail"), *resolved(SYNTHESIZE, out)[1:], *SYNTHESIZE_SMALL], dict(SYNTHESIZE.env))
     return out
+
+
+def output_folder(argv: list[str]) -> Path:
+    """The folder a command writes: its `--output_dir=` or `--root`."""
+    for i, a in enumerate(argv):
+        if a.startswith("--output_dir="):
+            return Path(a.removeprefix("--output_dir="))
+        if a == "--root":
+            return Path(argv[i + 1])
+    raise AssertionError(f"no output folder in {shlex.join(argv)}")
+
+
+def ran_by_outputs(command: Command, out: Path) -> bool:
+    """Whether `outputs` ran this command as written, the same small run its check would repeat; if so, what it
+    writes must be in its output folder."""
+    if command not in WRITTEN_BY:
+        return False
+    written = output_folder(resolved(command, out)) / WRITTEN_BY[command]
+    assert written.is_file(), f"{command.source}: {written} was not written"
+    return True
 
 
 def check(command: Command, out: Path, monkeypatch) -> str:
@@ -160,6 +184,8 @@ def check(command: Command, out: Path, monkeypatch) -> str:
         trains = not resumes and not any(a.startswith("--policy.repo_id=") for a in argv)
         argv = argv if resumes else fresh(argv, out, command.source)
         parse_lerobot(program, argv[1:] + (TRAIN_SMALL if trains else []), monkeypatch)
+        if trains and ran_by_outputs(command, out):
+            return "ran (by the outputs fixture)"
         if trains:
             run([str(BIN / program), *argv[1:], *TRAIN_SMALL], env)
             return "ran"
@@ -183,6 +209,8 @@ def check(command: Command, out: Path, monkeypatch) -> str:
                 env)
             return "ran"
         if verb == "synthesize" and Path(args.policy_path).is_dir() and not args.push_to_hub:
+            if ran_by_outputs(command, out):
+                return "ran (by the outputs fixture)"
             run([str(BIN / program), *fresh(argv, out, command.source)[1:], *SYNTHESIZE_SMALL], env)
             return "ran"
         if verb == "bench":
@@ -282,9 +310,14 @@ def test_card_templates_live_at_the_top_level_and_ship_with_the_package():
 
 @pytest.mark.slow
 def test_a_built_wheel_ships_the_card_templates(tmp_path):
-    """A normal (non-editable) install of the wheel renders both cards from its own copy of hub_cards/."""
+    """A normal (non-editable) install of the wheel renders both cards from its own copy of hub_cards/. Built from a
+    copy of the checkout: a build writes build/ and *.egg-info into its source folder, and the checkout is on the
+    PYTHONPATH of the tests running beside this one."""
     pytest.importorskip("setuptools", minversion="77")
-    run([sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "--no-build-isolation", "-q", "-w",
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", "data", "outputs", "runs", "build", "*.egg-info", "__pycache__", ".pytest_cache"))
+    run([sys.executable, "-m", "pip", "wheel", str(source), "--no-deps", "--no-build-isolation", "-q", "-w",
          str(tmp_path / "wheel")])
     wheel = next((tmp_path / "wheel").glob("*.whl"))
     run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(tmp_path / "site"), str(wheel)])
