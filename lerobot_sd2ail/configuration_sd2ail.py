@@ -30,6 +30,7 @@ MIN_INTS = {
     "num_generated_per_update": 1, "pseudo_buffer_capacity": 1, "pseudo_to_real_ratio": 1, "expert_batch_size": 1,
     "agent_batch_size": 1, "replay_capacity": 1, "warmup_steps": 0, "env_steps_per_update": 1,
     "disc_updates_every": 1, "log_freq": 0, "eta_anneal_steps": 1, "torch_threads": 1,
+    "bc_anneal_steps": 1,
 }
 INTERVALS = {
     "obs_std_floor": "(0, inf)", "beta_start": "(0, 1)", "beta_end": "(0, 1)", "disc_lr": "(0, inf)",
@@ -38,6 +39,7 @@ INTERVALS = {
     "critic_lr": "(0, inf)", "temperature_lr": "(0, inf)", "discount": "[0, 1]", "polyak_tau": "(0, 1]",
     "init_temperature": "(0, inf)", "target_entropy_scale": "(-inf, inf)", "log_std_min": "(-inf, inf)",
     "log_std_max": "(-inf, inf)", "actor_mean_reg": "[0, inf)", "actor_log_std_reg": "[0, inf)",
+    "bc_weight": "[0, inf)",
 }
 BETAS = ("disc_betas", "sac_betas")  # Adam's (beta1, beta2), each in [0, 1)
 WIDTHS = ("actor_hidden_dims", "critic_hidden_dims")
@@ -112,8 +114,8 @@ class SD2AILConfig(PreTrainedConfig):
     use_pedr: bool = True  # prioritized expert demonstration replay; False: uniform sampling, unit weights
     behavior_cloning: bool = False  # BC row: the actor maximises log pi(a_E|s_E) on the experts; no env, no D, no Q
 
-    # training keeps its replay, expert and pseudo-expert buffers as CPU tensors, so it runs on the CPU only (not
-    # lerobot's auto-selected GPU); a non-CPU device is refused before training starts
+    # every training tensor (buffers, sum trees, RNG streams, networks) lives here; "cpu" unless asked (not lerobot's
+    # auto-selected GPU): "cuda" trains on a GPU
     device: str | None = "cpu"
     # LeRobot's default is True, which makes every lerobot-train command without --policy.repo_id fail; here None
     # means "push when a repo id is given", and an explicit true/false is kept
@@ -126,6 +128,10 @@ class SD2AILConfig(PreTrainedConfig):
     ignore_terminations: bool = False  # True: the reference's no_terminal (bootstrap through falls); task presets
     fallen_tail_steps: int | None = None  # with ignore_terminations: end an episode K steps after its first
     # termination, stored as a truncation (bootstrapped), so the replay holds far fewer fallen frames (deviation)
+    # behaviour-cloning term on the actor (deviation): loss_pi + lambda * -log pi(a_E|s_E) on a batch of real expert
+    # frames, lambda going linearly from bc_weight to 0 over bc_anneal_steps updates (0: off, the paper)
+    bc_weight: float = 0.0
+    bc_anneal_steps: int = 50_000
     action_low: list[float] | None = None  # env action bounds (filled from the env's action space)
     action_high: list[float] | None = None
     obs_std_floor: float = 1e-2  # lower bound on the expert std used to normalise observations

@@ -236,6 +236,12 @@ class SD2AILPolicy(PreTrainedPolicy):
         loss_q = self.sac.critic_loss(obs, action, reward, next_obs, agent["terminated"])
         loss_pi, loss_alpha, log_pi = self.sac.actor_and_temperature_loss(obs)
         total = total + loss_q + loss_pi + loss_alpha
+        lam_bc = self.bc_coefficient()
+        if lam_bc > 0:  # annealed BC term (a deviation): + lambda * -log pi(a_E|s_E)
+            _, x_bc, _ = run.experts.sample(cfg.agent_batch_size, eta=0.0)
+            loss_bc = -self.sac.actor.log_prob(x_bc[:, : cfg.obs_dim], x_bc[:, cfg.obs_dim :]).mean()
+            total = total + lam_bc * loss_bc
+            metrics.update(loss_bc=loss_bc.detach(), bc_weight=lam_bc)
         run.updates += 1
         run.did_update = True
         metrics.update(
@@ -295,6 +301,12 @@ class SD2AILPolicy(PreTrainedPolicy):
         horizon = cfg.eta_anneal_steps or (ctx.steps if ctx else None) or 1_000_000
         frac = min(1.0, run.updates / max(horizon, 1)) if run else 0.0
         return cfg.eta_start + (cfg.eta_end - cfg.eta_start) * frac
+
+    def bc_coefficient(self) -> float:
+        """lambda of the BC term: bc_weight at the first update, linearly down to 0 after bc_anneal_steps updates."""
+        cfg, run = self.config, self.online_run
+        updates = run.updates if run is not None else 0
+        return cfg.bc_weight * max(0.0, 1.0 - updates / cfg.bc_anneal_steps)
 
     # ---------------------------------------------------------------- training: start, save, push
     def _start_run(self) -> OnlineRun:

@@ -37,6 +37,8 @@ REFUSED = [
     ({"log_freq": -1}, "log_freq " + INT.format(0, -1)),
     ({"eta_anneal_steps": 0}, "eta_anneal_steps must be an integer >= 1 (or unset), got 0"),
     ({"torch_threads": 0}, "torch_threads must be an integer >= 1 (or unset), got 0"),
+    ({"bc_anneal_steps": 0}, "bc_anneal_steps " + INT.format(1, 0)),
+    ({"bc_weight": -1.0}, "bc_weight " + NUM.format("[0, inf)", -1.0)),
     ({"obs_std_floor": 0.0}, "obs_std_floor " + NUM.format("(0, inf)", 0.0)),
     ({"beta_start": 0.0}, "beta_start " + NUM.format("(0, 1)", 0.0)),
     ({"beta_end": 1.0}, "beta_end " + NUM.format("(0, 1)", 1.0)),

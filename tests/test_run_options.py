@@ -193,3 +193,23 @@ def test_tune_allocator_false_leaves_glibc_alone(monkeypatch, hopper_demos):
         policy = make(hopper_demos, tune_allocator=tune, torch_threads=None)
         Trainer(policy).step()
     assert calls == ["tuned"]
+
+
+def test_the_bc_term_raises_the_actors_likelihood_of_expert_actions_and_anneals_to_zero(hopper_demos):
+    def expert_log_likelihood(policy: SD2AILPolicy) -> float:
+        x = policy.online_run.expert_frames()
+        with torch.no_grad():
+            return float(policy.sac.actor.log_prob(x[:, : policy.config.obs_dim], x[:, policy.config.obs_dim :]).mean())
+
+    likelihood, logged = {}, {}
+    for weight in (0.0, 5.0):
+        torch.manual_seed(0)
+        policy = make(hopper_demos, bc_weight=weight, bc_anneal_steps=60)
+        trainer = Trainer(policy)
+        logged[weight] = [(policy.bc_coefficient(), trainer.step()) for _ in range(120)]  # 101 updates
+        likelihood[weight] = expert_log_likelihood(policy)
+    assert likelihood[5.0] > likelihood[0.0] + 0.5, likelihood
+    assert all("loss_bc" not in metrics for _, metrics in logged[0.0])
+    updates = [(lam, "loss_bc" in m) for lam, m in logged[5.0][19:]]  # the 20th env step makes the first update
+    assert [lam for lam, _ in updates[:3]] == pytest.approx([5.0, 5.0 * 59 / 60, 5.0 * 58 / 60])
+    assert all(has for lam, has in updates[:60]) and not any(has for _, has in updates[60:])
