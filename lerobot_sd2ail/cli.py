@@ -28,6 +28,7 @@ from lerobot_sd2ail.datasets import (
     read_sd2ail_metadata,
     write_expert_dataset,
 )
+from lerobot_sd2ail.errors import CheckpointError, SD2AILError
 from lerobot_sd2ail.recording import load_policy, rollout
 
 
@@ -135,7 +136,7 @@ def add_convert(subparsers: argparse._SubParsersAction) -> None:
 
 def _load_sd2ail(spec: str) -> tuple[Any, Path, str]:
     """(policy, local folder, description) of an SD2AIL checkpoint with a diffusion model to sample from."""
-    from lerobot_sd2ail.hub import CheckpointError, checkpoint_dir
+    from lerobot_sd2ail.hub import checkpoint_dir
     from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 
     local, source = checkpoint_dir(spec)
@@ -295,20 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one verb; a bad input prints `error: <message>` to stderr and returns 2 (a failed Hub transfer: 1).
-
-    A bad option value is argparse's usage line and `error: ...` line, exit status 2."""
-    from lerobot_sd2ail.hub import HubError
-
+    """Run one verb; a plugin error prints `error: <message>` to stderr and returns its `exit_code` (a bad input 2,
+    a failed Hub transfer 1). A bad option value is argparse's usage line and `error: ...` line, exit status 2."""
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except DatasetValidationError as e:
+    except SD2AILError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    except HubError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        return e.exit_code
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from lerobot.utils.constants import HF_LEROBOT_HOME
 
 from lerobot_sd2ail import internals, synthetic
 from lerobot_sd2ail.datasets import DatasetValidationError
+from lerobot_sd2ail.errors import CheckpointError, HubError
 
 if TYPE_CHECKING:
     from lerobot_sd2ail.protocols import TrainedPolicy
@@ -44,14 +45,6 @@ SUMMARY_FILE = "sd2ail_summary.json"  # beside config.json in pretrained_model/ 
 TAU_CHUNK = 4096  # expert frames per all-T confidence pass when computing tau
 SWITCHES = ("use_pseudo_experts", "use_pedr", "discriminator_type", "reward_source", "behavior_cloning",
             "synthesis_start", "fallen_tail_steps", "bc_weight")
-
-
-class HubError(RuntimeError):
-    """A Hub transfer that failed; the message is one line and says what is left locally."""
-
-
-class CheckpointError(DatasetValidationError):
-    """A --policy.path that is no usable checkpoint (bad input, not the Hub's doing; the CLI exits 2)."""
 
 
 def _reason(e: BaseException, endpoint: str) -> str:

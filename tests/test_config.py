@@ -6,7 +6,7 @@ import pytest
 
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.envs import MujocoEnv
-from lerobot_sd2ail.errors import ConfigError, InputError, input_error_in_chain
+from lerobot_sd2ail.errors import ConfigError, HubError, InputError, SD2AILError, plugin_error_in_chain
 
 INT = "must be an integer >= {}, got {}"
 NUM = "must be a finite number in {}, got {}"
@@ -93,7 +93,7 @@ def test_a_config_value_out_of_range_is_one_config_error(overrides: dict, messag
     with pytest.raises(ConfigError) as raised:
         SD2AILConfig(device="cpu", **overrides)
     assert str(raised.value) == message
-    assert isinstance(raised.value, ValueError) and input_error_in_chain(raised.value) is raised.value
+    assert isinstance(raised.value, ValueError) and plugin_error_in_chain(raised.value) is raised.value
 
 
 ACCEPTED = [{"warmup_steps": 0}, {"log_freq": 0}, {"tau_init": 0.0}, {"tau_init": 1.0}, {"polyak_tau": 1.0},
@@ -137,6 +137,19 @@ def test_the_input_error_is_found_through_chained_wrappers():
         except RuntimeError as e:
             raise KeyError("`policy`: Could not decode the value into any of the given types") from e
     except KeyError as outer:
-        found = input_error_in_chain(outer)
+        found = plugin_error_in_chain(outer)
     assert isinstance(found, ConfigError) and str(found) == "warmup_steps must be an integer >= 0, got -1"
-    assert input_error_in_chain(KeyError("not ours")) is None
+    assert plugin_error_in_chain(KeyError("not ours")) is None
+
+
+@pytest.mark.parametrize(("error", "code"), [(ConfigError("a bad option"), 2), (HubError("cannot push"), 1)])
+def test_the_cli_prints_any_plugin_error_as_one_line_with_its_exit_status(error, code, monkeypatch, capsys):
+    from lerobot_sd2ail import cli
+
+    def failing(args) -> int:
+        raise error
+
+    monkeypatch.setattr(cli, "run_push", failing)
+    assert cli.main(["push", "--root", "nowhere", "--repo-id", "user/x"]) == code
+    assert capsys.readouterr().err == f"error: {error}\n"
+    assert isinstance(error, SD2AILError) and plugin_error_in_chain(RuntimeError("wrapped")) is None

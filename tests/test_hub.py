@@ -264,7 +264,7 @@ def test_server_dying_mid_upload_is_a_clear_error_and_keeps_local_files(seeded_r
     out, result, dying = seeded_run
     assert result.returncode != 0 and dying.dead
     last = result.stderr.strip().splitlines()[-1]
-    assert re.fullmatch(rf"lerobot_sd2ail\.hub\.HubError: cannot push model {SEEDED}: lost the connection to "
+    assert re.fullmatch(rf"error: cannot push model {SEEDED}: lost the connection to "
                         rf"{re.escape(dying.url)} \(ConnectionError\); the local files at {re.escape(str(out))} are "
                         r"intact", last), last
     assert [c.message for c in dying.repo("model", SEEDED).commits.values()] == ["initial commit"]
