@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from lerobot_sd2ail import internals
 from lerobot_sd2ail.datasets import METADATA_PATH, DatasetValidationError
 
 TASKS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5", "ant": "Ant-v5"}
@@ -39,7 +40,7 @@ DIFFUSION_VARIANTS = ("sd2ail", "diffail", "pseudo-only", "pedr-only")  # the T 
 OWN_FLAGS = ("--config_path", "--resume", "--output_dir", "--steps", "--eval_freq", "--save_freq", "--seed",
              "--dataset.")  # lerobot-train options the bench sets itself
 RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE, RESULTS_FILE = "run.json", "train.log", "train", ".lock", "results.json"
-RESUME_CONFIG = "checkpoints/last/pretrained_model/train_config.json"
+RESUME_CONFIG = f"checkpoints/last/{internals.PRETRAINED_MODEL_DIR}/train_config.json"
 PATH_FLAGS = ("--config_path=", "--dataset.root=", "--output_dir=")  # machine-dependent: left out of a record's args
 RECORD_KEYS = ("key", "status", "steps", "eval_freq")  # what a kept run record needs
 POLL_S = 0.5

@@ -130,7 +130,7 @@ def test_no_other_module_touches_these_internals():
 
     package = Path(internals.__file__).parent
     private = re.compile(r"_getframe|f_locals|f_back|\._elapsed_steps|torch\.cpu\._is|embed_images|_load_as_safetensor"
-                         r"|[\"']pretrained_model[\"']")
+                         r"|[\"'/]pretrained_model[\"'/]")
     found = [f"{path.name}:{number}" for path in sorted(package.rglob("*.py")) if path.name != "internals.py"
              for number, line in enumerate(path.read_text().splitlines(), 1) if private.search(line)]
     assert not found, f"lerobot/gymnasium/torch internals outside lerobot_sd2ail/internals.py: {found}"
