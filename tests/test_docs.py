@@ -10,6 +10,7 @@ benchmark scripts, `bash -n` for shell scripts. Paths under `outputs/` are redir
 """
 
 import argparse
+import json
 import os
 import re
 import runpy
@@ -262,6 +263,17 @@ def test_readme_training_commands_need_no_repo_id(monkeypatch):
     for command in readme:
         cfg = parse_lerobot("lerobot-train", resolved(command, Path("/nonexistent"))[1:], monkeypatch)
         assert isinstance(cfg, TrainPipelineConfig) and cfg.policy.push_to_hub is False
+
+
+@pytest.mark.parametrize("preset", sorted((ROOT / "configs").glob("*.json")), ids=lambda p: p.name)
+def test_every_preset_parses_and_validates_as_lerobot_train_reads_it(preset: Path, monkeypatch):
+    from lerobot.configs.train import TrainPipelineConfig
+
+    dataset = json.loads(preset.read_text())["dataset"]
+    root = [] if dataset.get("root") else [f"--dataset.root={ROOT / 'data' / dataset['repo_id'].split('/')[1]}"]
+    cfg = parse_lerobot("lerobot-train", [f"--config_path={preset}", *root], monkeypatch)  # the bundled experts
+    assert isinstance(cfg, TrainPipelineConfig) and cfg.policy.type == "sd2ail" and cfg.policy.push_to_hub is False
+    assert cfg.batch_size == 1 and cfg.num_workers == 0  # the in-memory buffers feed the updates
 
 
 def tracked_files() -> list[str]:
