@@ -29,10 +29,10 @@ class Collector:
         self.obs, _ = self.env.reset(seed=seed)
         self.env_steps = 0
         self.episodes = 0
-        self.episode_return = 0.0
+        self.episode_return = 0.0  # env reward up to the first termination: the env's own episode return
         self.episode_length = 0
         self.last_return = float("nan")
-        self.last_length = 0
+        self.last_length = 0  # env steps of the last episode up to its first termination
 
     def step(self, action: np.ndarray, replay: AgentReplay) -> None:
         """Apply `action` in [-1, 1] (scaled to the env's bounds) and store the transition."""
@@ -41,7 +41,8 @@ class Collector:
         bootstrap_stop = bool(terminated) and not self.ignore_terminations
         replay.add(self.obs, action, float(reward), next_obs, bootstrap_stop)
         self.env_steps += 1
-        self.episode_return += float(reward)
+        if self.fallen_at is None:
+            self.episode_return += float(reward)
         self.episode_length += 1
         if terminated and self.fallen_at is None:
             self.fallen_at = self.episode_length
@@ -49,7 +50,7 @@ class Collector:
         cut = tail is not None and self.fallen_at is not None and self.episode_length - self.fallen_at >= tail
         if bootstrap_stop or truncated or cut:
             self.episodes += 1
-            self.last_return, self.last_length = self.episode_return, self.episode_length
+            self.last_return, self.last_length = self.episode_return, self.fallen_at or self.episode_length
             self.episode_return, self.episode_length, self.fallen_at = 0.0, 0, None
             next_obs, _ = self.env.reset()
         self.obs = next_obs

@@ -101,6 +101,11 @@ def test_collector_termination_semantics(ignore_terminations: bool):
     unhealthy = (z <= 0.7) | (np.abs(angle) >= 0.2)  # Hopper-v5 is healthy only while z > 0.7 and |angle| < 0.2
     if ignore_terminations:  # the reference's no_terminal: fallen states keep coming until the 1000-step limit
         assert not terminal.any() and unhealthy.sum() > 500 and collector.episodes == 1
+        fall = int(np.flatnonzero(unhealthy)[0])  # the logged return is the env's: rewards up to the first fall
+        rewards = replay.storage["env_reward"].numpy().astype(np.float64)
+        assert collector.last_length == fall + 1 < 1000
+        assert collector.last_return == pytest.approx(rewards[: fall + 1].sum(), rel=1e-6)
+        assert abs(collector.last_return - rewards.sum()) > 1.0
     else:  # Gymnasium semantics: every fall is a terminal transition and starts a new episode
         assert terminal.sum() == collector.episodes > 10 and unhealthy[terminal].all()
 
