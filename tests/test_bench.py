@@ -114,6 +114,22 @@ def reference_machine() -> dict:
             "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": bf16}
 
 
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--dry-run"], "lerobot-train would refuse the arguments: unrecognized arguments: --dry-run"),
+    (["--policy.bc_weight=-1"], "lerobot-train would refuse the arguments: bc_weight must be"),
+    (["--policy.diffusion_steps=ten"],
+     "lerobot-train would refuse the arguments: `policy.diffusion_steps`: Couldn't parse 'ten' into an int"),
+])
+def test_train_arguments_lerobot_train_would_refuse_are_one_line_errors_before_any_run(
+        hopper_demos, tmp_path, capsys, extra: list[str], message: str):
+    """A bench option after `--`, or a bad policy value, fails once before any run starts (not once per run)."""
+    out = tmp_path / "out"
+    assert main([*bench_argv(out, hopper_demos), *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
+    assert not out.exists()
+
+
 def test_machine_names_the_cpu_and_whether_it_has_native_bf16():
     info = machine()
     assert info | {"torch": Version(info["torch"]).public} == reference_machine()
