@@ -28,7 +28,7 @@ from lerobot_sd2ail.datasets import (
     read_sd2ail_metadata,
     write_expert_dataset,
 )
-from lerobot_sd2ail.errors import CheckpointError, SD2AILError
+from lerobot_sd2ail.errors import CheckpointError, InputError, SD2AILError
 from lerobot_sd2ail.recording import load_policy, rollout
 
 
@@ -167,16 +167,17 @@ def run_synthesize(args: argparse.Namespace) -> int:
             raise DatasetValidationError(f"{source} records tau = {tau} ({hub.SUMMARY_FILE}), not in (0, 1): "
                                          "pass --tau")
     step = int(summary.get("step", synthetic.UNKNOWN_STEP))
+    start_frames, start_source = _start_frames(args, policy, source)
     set_seed(args.seed)
     if args.compile and not policy.discriminator.diffusion.compile_passes():
         print("torch.compile does not work on this machine: sampling with the eager passes", file=sys.stderr)
     start = time.perf_counter()
     data, candidates, passed = synthetic.sample_checkpoint(policy, args.num_samples, tau, step, args.batch_size,
-                                                           args.max_candidates)
+                                                           args.max_candidates, start_frames=start_frames)
     minutes = (time.perf_counter() - start) / 60
     provenance = {"generated_by": f"`lerobot-sd2ail synthesize` (seed {args.seed})", "source": f"`{source}`",
                   "step": step, "tau": tau, "tau_source": tau_source, "candidates": candidates, "passed": passed,
-                  "seed": args.seed}
+                  "seed": args.seed, "start": start_source}
     synthetic.write_pseudo_expert_dataset(data, args.repo_id, root, policy.config.env_task,
                                           policy.config.env_task_kwargs, provenance)
     print(f"wrote {len(data)} pseudo-experts of {policy.config.env_task} to {root}: {candidates} candidates scored, "
@@ -192,6 +193,26 @@ def run_synthesize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _start_frames(args: argparse.Namespace, policy: Any, source: str) -> tuple[torch.Tensor | None, str]:
+    """(model-space expert frames the reverse chains start from, noised to step T, or None for N(0, I); how the
+    chains start, for the dataset's metadata)."""
+    start = args.start or policy.config.synthesis_start
+    if start == "noise":
+        if args.expert_dataset is not None:
+            raise InputError("--expert-dataset is only used with --start experts (this sampling starts from N(0, I))")
+        return None, "N(0, I)"
+    if args.expert_dataset is None:
+        how = "--start experts" if args.start else f"{source} was trained with synthesis_start=experts"
+        raise InputError(f"{how}: pass --expert-dataset ROOT (the expert frames to noise), or --start noise")
+    from lerobot_sd2ail.datasets import load_expert_arrays
+
+    arrays = load_expert_arrays("local/experts", args.expert_dataset, args.expert_episodes, policy.config.env_task,
+                                policy.config.env_task_kwargs)
+    episodes = "all episodes" if args.expert_episodes is None else f"episodes {args.expert_episodes}"
+    frames = policy.model_input(arrays.observations, arrays.actions)
+    return frames, f"{len(frames)} expert frames of {args.expert_dataset} ({episodes}) noised to step T"
+
+
 def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("synthesize", help="sample pseudo-experts from an SD2AIL checkpoint")
     parser.add_argument("--policy.path", dest="policy_path", required=True,
@@ -201,6 +222,10 @@ def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--root", type=Path, help="output folder (must not exist; default $HF_LEROBOT_HOME/<repo-id>)")
     parser.add_argument("--tau", type=_threshold, help="admission threshold D > tau, in (0, 1) (default: the "
                         "checkpoint's mean D of its real experts, recorded in sd2ail_summary.json)")
+    parser.add_argument("--start", choices=("noise", "experts"), help="x_T of the reverse chains: N(0, I), or "
+                        "expert frames noised to step T (default: the checkpoint's synthesis_start)")
+    parser.add_argument("--expert-dataset", type=Path, help="expert LeRobotDataset of the task (with --start experts)")
+    parser.add_argument("--expert-episodes", type=_seed, nargs="+", help="its episodes to start from (default: all)")
     parser.add_argument("--seed", type=_seed, default=0, help="torch seed of the sampling")
     parser.add_argument("--batch-size", type=_positive_int, default=1024, help="candidates per reverse-diffusion pass")
     parser.add_argument("--max-candidates", type=_positive_int, help="give up after this many (default 100 x N)")

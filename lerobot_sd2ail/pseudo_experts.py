@@ -39,17 +39,20 @@ def synthesize(
     real_experts: Tensor | None,
     tau_conf: float,
     start: str = "noise",
+    start_frames: Tensor | None = None,
 ) -> Synthesis:
     """Generate `num_samples` candidates; tau = mean all-T D of `real_experts` when given, else `tau_conf`.
 
     `start`: "noise" reverse-diffuses from x_T ~ N(0, I) (the paper); "experts" from real expert frames (drawn
-    uniformly from `real_experts`) noised to step T. The real batch and the candidates share one confidence pass.
+    uniformly from `start_frames`, default `real_experts`) noised to step T. The real batch and the candidates share
+    one confidence pass.
     """
     x0_start = None
     if start == "experts":
-        if real_experts is None:
+        pool = real_experts if start_frames is None else start_frames
+        if pool is None:
             raise ValueError("synthesis from noised experts needs real expert frames")
-        x0_start = real_experts[torch.randint(0, real_experts.shape[0], (num_samples,), device=real_experts.device)]
+        x0_start = pool[torch.randint(0, pool.shape[0], (num_samples,), device=pool.device)]
     samples = disc.diffusion.sample(num_samples, x0_start=x0_start)
     if real_experts is None:
         return Synthesis(samples, disc.confidence(samples), tau_conf)

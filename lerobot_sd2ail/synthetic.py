@@ -100,8 +100,10 @@ def sample_checkpoint(
     batch_size: int = 1024,
     max_candidates: int | None = None,
     progress: bool = True,
+    start_frames: Tensor | None = None,
 ) -> tuple[PseudoExperts, int, int]:
-    """Reverse-diffuse candidates from the checkpoint's diffusion model until `num_samples` have D > tau.
+    """Reverse-diffuse candidates from the checkpoint's diffusion model until `num_samples` have D > tau; from
+    N(0, I), or with `start_frames` (model space) from those frames, drawn uniformly, noised to the last step.
 
     Returns the first `num_samples` admitted samples, the number of candidates scored and how many of them had
     D > tau (the last batch may pass more than are kept). Fails (nothing returned) after `max_candidates` (default
@@ -118,7 +120,8 @@ def sample_checkpoint(
                     f"only {admitted} of {num_samples} samples had D > tau = {tau:.4g} after {candidates} candidates "
                     f"({passed / candidates:.2%} admitted): lower --tau or raise --max-candidates"
                 )
-            syn = synthesize(disc, batch_size, None, tau)
+            syn = synthesize(disc, batch_size, None, tau, "noise" if start_frames is None else "experts",
+                             start_frames)
             passing = syn.admitted.nonzero().squeeze(1)
             keep = passing[: num_samples - admitted]
             rows.append(syn.samples[keep])

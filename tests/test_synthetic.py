@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import torch
 from conftest import DEMO_REPO_ID, local_files
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
@@ -17,7 +18,7 @@ from lerobot.policies.factory import make_policy
 from lerobot_sd2ail import internals, synthetic
 from lerobot_sd2ail.cli import main
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
-from lerobot_sd2ail.datasets import DatasetValidationError
+from lerobot_sd2ail.datasets import DatasetValidationError, validate_expert_dataset
 from lerobot_sd2ail.synthetic import PseudoExperts, read_pseudo_expert_dataset, write_pseudo_expert_dataset
 
 
@@ -91,6 +92,43 @@ def test_synthesize_reports_the_admission_rate_of_the_scored_candidates(hopper_d
     recorded = json.loads((tmp_path / "s" / "meta" / "sd2ail.json").read_text())
     assert (recorded["frames"], recorded["candidates"], recorded["passed"]) == (10, 64, 64)
     assert "64 → 10 (100.0% of the candidates had D > tau)" in (tmp_path / "s" / "README.md").read_text()
+
+
+def test_synthesize_starts_where_the_checkpoint_was_trained_to_start(hopper_demos, tmp_path, capsys):
+    """A checkpoint trained with synthesis_start=experts: synthesize asks for the expert frames, then its reverse
+    chains start from them noised to step T, so its samples lie far nearer those frames than N(0, I) chains' do."""
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    config = SD2AILConfig(device="cpu", disc_hidden_dim=32, actor_hidden_dims=[32], critic_hidden_dims=[32],
+                          synthesis_start="experts")
+    policy = make_policy(config, ds_meta=meta)
+    policy.save_pretrained(tmp_path / "model")
+    before = local_files(hopper_demos)
+
+    def argv(name: str, *extra: str) -> list[str]:
+        return ["synthesize", "--policy.path", str(tmp_path / "model"), "--num-samples", "200", "--batch-size",
+                "200", "--tau", "1e-6", "--repo-id", f"local/{name}", "--root", str(tmp_path / name), *extra]
+
+    assert main(argv("none")) == 2
+    err = capsys.readouterr().err
+    assert "was trained with synthesis_start=experts: pass --expert-dataset ROOT" in err and err.count("\n") == 1
+    assert main(argv("stray", "--start", "noise", "--expert-dataset", str(hopper_demos))) == 2
+    assert "--expert-dataset is only used with --start experts" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists() and not (tmp_path / "stray").exists()
+
+    assert main(argv("experts", "--expert-dataset", str(hopper_demos), "--expert-episodes", "1")) == 0
+    assert main(argv("noise", "--start", "noise")) == 0
+    assert local_files(hopper_demos) == before  # the expert dataset is only read
+    expert = validate_expert_dataset(hopper_demos, "Hopper-v5", None, [1])
+    x_e = policy.model_input(expert.observations, expert.actions)
+
+    def distance_to_experts(name: str) -> float:
+        data = read_pseudo_expert_dataset(tmp_path / name, "Hopper-v5")
+        return float(torch.cdist(synthetic.to_model_space(policy, data)[0], x_e).min(dim=1).values.median())
+
+    near, far = distance_to_experts("experts"), distance_to_experts("noise")
+    assert near < 0.5 * far, (near, far)
+    recorded = json.loads((tmp_path / "experts" / "meta" / "sd2ail.json").read_text())
+    assert recorded["start"] == f"{len(x_e)} expert frames of {hopper_demos} (episodes [1]) noised to step T"
 
 
 def test_a_seed_dataset_with_actions_out_of_bounds_is_refused(hopper_demos, tmp_path):
