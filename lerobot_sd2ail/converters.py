@@ -14,8 +14,8 @@ from lerobot_sd2ail.datasets import (
     DatasetValidationError,
     Trajectories,
     check_new_root,
+    data_format,
     out_of_bounds,
-    task_spaces,
     write_expert_dataset,
 )
 from lerobot_sd2ail.envs import TaskKwargs
@@ -124,7 +124,7 @@ def convert_dataset(
         data = data.select(kept)
     clipped = None
     if clip_actions and np.asarray(data.actions).dtype.kind in "fiu" and np.ndim(data.actions) == 2:
-        spaces = task_spaces(task, task_kwargs)
+        spaces = data_format(task, task_kwargs)
         if np.shape(data.actions)[1] == spaces.act_dim:
             actions = np.asarray(data.actions, dtype=np.float64)
             clipped = int((out_of_bounds(actions, spaces.low, spaces.high) > 0).any(axis=1).sum())

@@ -26,8 +26,7 @@ from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
 from lerobot.utils.utils import SuppressProgressBars
 from tqdm import tqdm
 
-from lerobot_sd2ail.envs import TaskKwargs, UnknownTaskError
-from lerobot_sd2ail.envs import task_spaces as env_spaces
+from lerobot_sd2ail.envs import TaskKwargs, UnknownTaskError, task_spaces
 from lerobot_sd2ail.errors import InputError
 
 REWARD = "next.reward"
@@ -47,7 +46,7 @@ class ActionBoundsError(DatasetValidationError):
 
 
 @dataclass(frozen=True)
-class TaskSpaces:
+class DataFormat:
     """What expert data must fit: the dims of the task's spaces, its control frequency and its action bounds."""
 
     obs_dim: int
@@ -99,10 +98,10 @@ class ExpertArrays:
     task: str | None
 
 
-def task_spaces(task: str, task_kwargs: TaskKwargs | None = None) -> TaskSpaces:
+def data_format(task: str, task_kwargs: TaskKwargs | None = None) -> DataFormat:
     """The dims, fps and action bounds of `task`, read from the real env (built once per task and kwargs)."""
     try:
-        spaces = env_spaces(task, task_kwargs)
+        spaces = task_spaces(task, task_kwargs)
     except UnknownTaskError as e:
         raise DatasetValidationError(str(e)) from e
     except (TypeError, gym.error.Error) as e:
@@ -111,7 +110,7 @@ def task_spaces(task: str, task_kwargs: TaskKwargs | None = None) -> TaskSpaces:
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise DatasetValidationError(f"{task} {name} are {space}, but expert datasets need 1-D Box spaces")
     low, high = (np.asarray(b, dtype=np.float64) for b in (spaces.action.low, spaces.action.high))
-    return TaskSpaces(spaces.obs_dim, spaces.act_dim, spaces.fps, low, high)
+    return DataFormat(spaces.obs_dim, spaces.act_dim, spaces.fps, low, high)
 
 
 def out_of_bounds(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
@@ -125,7 +124,7 @@ def _bounds(low: float, high: float) -> str:
     return f"[{low:.6g}, {high:.6g}]"
 
 
-def check_action_bounds(actions: np.ndarray, spaces: TaskSpaces, task: str, lengths: np.ndarray | None = None,
+def check_action_bounds(actions: np.ndarray, spaces: DataFormat, task: str, lengths: np.ndarray | None = None,
                         episode_ids: np.ndarray | None = None) -> None:
     """An ActionBoundsError naming the number of frames outside `task`'s action space and the worst value."""
     excess = out_of_bounds(np.asarray(actions, dtype=np.float64), spaces.low, spaces.high)
@@ -170,7 +169,7 @@ def _check_arrays(
     actions: np.ndarray,
     episode_lengths: Sequence[int],
     task: str,
-    spaces: TaskSpaces,
+    spaces: DataFormat,
     rewards: np.ndarray | None,
     episode_ids: np.ndarray | None = None,
     min_length: int = MIN_EPISODE_FRAMES,
@@ -216,7 +215,7 @@ def validate_arrays(
 ) -> None:
     """Check expert frames against `task`'s spaces: dims, dtypes, finite values, episode lengths, action bounds."""
     _check_arrays(np.asarray(observations), np.asarray(actions), episode_lengths, task,
-                  task_spaces(task, task_kwargs), None if rewards is None else np.asarray(rewards))
+                  data_format(task, task_kwargs), None if rewards is None else np.asarray(rewards))
 
 
 def read_sd2ail_metadata(root: str | Path) -> dict | None:
@@ -252,7 +251,7 @@ def write_expert_dataset(
     """
     root = Path(root)
     check_new_root(root)
-    spaces = task_spaces(task, task_kwargs)
+    spaces = data_format(task, task_kwargs)
     obs_dim, act_dim, fps = spaces.obs_dim, spaces.act_dim, spaces.fps
     _check_arrays(data.observations, data.actions, data.lengths, task, spaces, data.rewards)
     frames = len(data.observations)
@@ -346,7 +345,7 @@ def validate_expert_dataset(
     task = task or recorded_task
     if task_kwargs is None and recorded is not None and task == recorded_task:
         task_kwargs = recorded.get("task_kwargs", {})
-    spaces = task_spaces(task, task_kwargs)
+    spaces = data_format(task, task_kwargs)
     for key, dim, what in ((OBS_STATE, spaces.obs_dim, "observations"), (ACTION, spaces.act_dim, "actions")):
         feature = info["features"].get(key)
         if feature is None:

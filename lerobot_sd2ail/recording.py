@@ -21,11 +21,11 @@ from tqdm import tqdm
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.datasets import (
     ActionBoundsError,
+    DataFormat,
     DatasetValidationError,
-    TaskSpaces,
     Trajectories,
+    data_format,
     out_of_bounds,
-    task_spaces,
 )
 from lerobot_sd2ail.envs import TaskKwargs, make_task_env
 
@@ -48,7 +48,7 @@ class LeRobotPolicy:
         if not (path / "config.json").is_file():
             raise DatasetValidationError(f"--policy.path {path} has no config.json (pass a pretrained_model folder)")
         self.config = PreTrainedConfig.from_pretrained(path)
-        spaces = task_spaces(task, task_kwargs)
+        spaces = data_format(task, task_kwargs)
         obs_dim, act_dim = spaces.obs_dim, spaces.act_dim
         for features, key, dim in ((self.config.input_features, OBS_STATE, obs_dim),
                                    (self.config.output_features, ACTION, act_dim)):
@@ -96,7 +96,7 @@ def load_policy(spec: str, task: str, task_kwargs: TaskKwargs | None = None, det
     return lambda observation: function(observation, **kwargs)
 
 
-def _checked_action(raw: Any, spaces: TaskSpaces, task: str, episode: int, step: int, clip: bool) -> np.ndarray:
+def _checked_action(raw: Any, spaces: DataFormat, task: str, episode: int, step: int, clip: bool) -> np.ndarray:
     """The policy's action as float32 of the task's shape, finite and inside its bounds (clipped there if `clip`)."""
     action = np.asarray(raw)
     where = f"at episode {episode} step {step}"
@@ -134,7 +134,7 @@ def rollout(
 
     An action outside the task's bounds is an error, or with `clip_actions` clipped to them (as MuJoCo applies it)
     before it is stepped and stored."""
-    spaces = task_spaces(task, task_kwargs)
+    spaces = data_format(task, task_kwargs)
     act_dim = spaces.act_dim
     set_seed(seed)
     env = make_task_env(task, task_kwargs, **({"max_episode_steps": max_steps} if max_steps else {}))

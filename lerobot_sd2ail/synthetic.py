@@ -29,9 +29,9 @@ from lerobot_sd2ail.datasets import (
     _check_arrays,
     _column,
     check_new_root,
+    data_format,
     new_lerobot_dataset,
     read_sd2ail_metadata,
-    task_spaces,
     validate_expert_dataset,
 )
 from lerobot_sd2ail.process import tune_allocator
@@ -167,7 +167,7 @@ def write_pseudo_expert_dataset(
     n = len(data)
     if n == 0:
         raise DatasetValidationError("there are no pseudo-expert samples to write")
-    spaces = task_spaces(task, task_kwargs)
+    spaces = data_format(task, task_kwargs)
     obs_dim, act_dim, fps = spaces.obs_dim, spaces.act_dim, spaces.fps
     _check_arrays(data.observations, data.actions, [n], task, spaces, None, min_length=1)
     for name, values in ((CONFIDENCE, data.confidence), (GENERATED_AT, data.generated_at_step)):

@@ -171,14 +171,14 @@ def test_mujoco_gl_is_chosen_by_platform(environ, system, expected):
 
 
 def test_task_spaces_come_from_one_env_per_task_and_kwargs():
-    from lerobot_sd2ail.datasets import task_spaces as dataset_spaces
+    from lerobot_sd2ail.datasets import data_format
     from lerobot_sd2ail.envs import _task_spaces, task_spaces
 
     reference = gym.make("Pusher-v5")
     _task_spaces.cache_clear()
     spaces = task_spaces("Pusher-v5")
     assert (spaces.obs_dim, spaces.act_dim, spaces.fps) == (23, 7, 20)
-    assert dataset_spaces("Pusher-v5").low.shape == (7,)
+    assert data_format("Pusher-v5").low.shape == (7,)
     assert spaces.action == reference.action_space and spaces.observation == reference.observation_space
     cfg = MujocoEnv(task="Pusher-v5", render_every=0)
     assert cfg.fps == 20 and cfg.features["action"].shape == (7,) and cfg.features["agent_pos"].shape == (23,)
