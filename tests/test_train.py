@@ -353,7 +353,8 @@ def test_signals_are_given_back_after_the_last_update():
 @pytest.mark.slow
 def test_sigterm_writes_a_checkpoint_then_the_run_resumes(hopper_demos, tmp_path: Path):
     out, log = tmp_path / "run", tmp_path / "log.txt"
-    args = [*TINY, *data_args(hopper_demos), "--steps=100000", "--save_freq=100000", f"--output_dir={out}"]
+    args = [*TINY, *data_args(hopper_demos), "--steps=100000", "--save_freq=100000", f"--output_dir={out}",
+            "--policy.compile_model=false"]  # a 100k-step run would compile its passes; this one stops early
     with log.open("w") as sink:
         proc = subprocess.Popen([str(BIN / "lerobot-train"), *args], env=ENV, stdout=sink, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 600
