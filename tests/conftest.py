@@ -81,6 +81,12 @@ def hopper_demos(tmp_path_factory) -> Path:
     return root
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
+    """`-n auto` (pyproject.toml) runs in this one process when only single tests (`file::test` ids) are asked
+    for, so one test does not wait for workers to start; otherwise xdist's own count (one worker per core)."""
+    return 0 if config.args and all("::" in arg for arg in config.args) else None
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Put the tests of a module that use one of its module-scoped fixtures (a real training run, a bench, a Hub
     push, ...) into one xdist group: with `--dist loadgroup` (pyproject.toml) they run on one worker, one after
