@@ -164,7 +164,7 @@ def _check_finite(name: str, values: np.ndarray, lengths: np.ndarray, episode_id
                                      f"{frame - int(ends[k] - lengths[k])} of episode {int(episode_ids[k])}")
 
 
-def _check_arrays(
+def check_arrays(
     observations: np.ndarray,
     actions: np.ndarray,
     episode_lengths: Sequence[int],
@@ -214,7 +214,7 @@ def validate_arrays(
     rewards: np.ndarray | None = None,
 ) -> None:
     """Check expert frames against `task`'s spaces: dims, dtypes, finite values, episode lengths, action bounds."""
-    _check_arrays(np.asarray(observations), np.asarray(actions), episode_lengths, task,
+    check_arrays(np.asarray(observations), np.asarray(actions), episode_lengths, task,
                   data_format(task, task_kwargs), None if rewards is None else np.asarray(rewards))
 
 
@@ -253,7 +253,7 @@ def write_expert_dataset(
     check_new_root(root)
     spaces = data_format(task, task_kwargs)
     obs_dim, act_dim, fps = spaces.obs_dim, spaces.act_dim, spaces.fps
-    _check_arrays(data.observations, data.actions, data.lengths, task, spaces, data.rewards)
+    check_arrays(data.observations, data.actions, data.lengths, task, spaces, data.rewards)
     frames = len(data.observations)
     for name, flags in ((DONE, data.terminated), (TRUNCATED, data.truncated)):
         if np.shape(flags) not in ((frames,), (frames, 1)):
@@ -302,7 +302,8 @@ def new_lerobot_dataset(repo_id: str, fps: int, features: dict[str, dict], root:
         raise
 
 
-def _column(table: pa.Table, key: str) -> np.ndarray:
+def table_column(table: pa.Table, key: str) -> np.ndarray:
+    """One column of a parquet table as an array; (rows, width) for list columns."""
     column = table.column(key).combine_chunks()
     if pa.types.is_fixed_size_list(column.type) or pa.types.is_list(column.type):
         return np.array(column.flatten().to_numpy(zero_copy_only=False)).reshape(len(column), -1)
@@ -368,7 +369,7 @@ def validate_expert_dataset(
     table = pads.dataset(files, format="parquet").to_table(
         columns=[OBS_STATE, ACTION, "episode_index"], filter=pads.field("episode_index").isin(selected)
     )
-    episode_index = _column(table, "episode_index").astype(np.int64)
+    episode_index = table_column(table, "episode_index").astype(np.int64)
     if np.any(np.diff(episode_index) < 0):
         raise DatasetValidationError(f"{root} frames are not ordered by episode")
     found, starts, lengths = np.unique(episode_index, return_index=True, return_counts=True)
@@ -376,9 +377,9 @@ def validate_expert_dataset(
     if empty:
         raise DatasetValidationError(f"episode {empty[0]} of {root} is empty (0 frames)")
     # LeRobot stores a 1-dim feature as a scalar column: (N,) -> (N, 1)
-    observations, actions = (_column(table, key).astype(np.float32).reshape(table.num_rows, -1)
+    observations, actions = (table_column(table, key).astype(np.float32).reshape(table.num_rows, -1)
                              for key in (OBS_STATE, ACTION))
-    _check_arrays(observations, actions, lengths, task, spaces, None, found, min_length)
+    check_arrays(observations, actions, lengths, task, spaces, None, found, min_length)
     bounds = [(int(s), int(s + n)) for s, n in zip(starts, lengths, strict=True)]
     return ExpertArrays(observations, actions, episode_index, bounds, task)
 

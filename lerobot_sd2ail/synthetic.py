@@ -26,12 +26,12 @@ from lerobot_sd2ail import internals
 from lerobot_sd2ail.datasets import (
     METADATA_PATH,
     DatasetValidationError,
-    _check_arrays,
-    _column,
+    check_arrays,
     check_new_root,
     data_format,
     new_lerobot_dataset,
     read_sd2ail_metadata,
+    table_column,
     validate_expert_dataset,
 )
 from lerobot_sd2ail.process import tune_allocator
@@ -169,7 +169,7 @@ def write_pseudo_expert_dataset(
         raise DatasetValidationError("there are no pseudo-expert samples to write")
     spaces = data_format(task, task_kwargs)
     obs_dim, act_dim, fps = spaces.obs_dim, spaces.act_dim, spaces.fps
-    _check_arrays(data.observations, data.actions, [n], task, spaces, None, min_length=1)
+    check_arrays(data.observations, data.actions, [n], task, spaces, None, min_length=1)
     for name, values in ((CONFIDENCE, data.confidence), (GENERATED_AT, data.generated_at_step)):
         if np.shape(values) != (n,):
             raise DatasetValidationError(f"'{name}' has shape {np.shape(values)} but there are {n} samples")
@@ -232,8 +232,8 @@ def read_pseudo_expert_dataset(root: Path, task: str, task_kwargs: dict | None =
     arrays = validate_expert_dataset(root, task, task_kwargs, min_length=1)
     parquet = sorted(str(p) for p in (root / "data").glob("*/*.parquet"))
     table = pads.dataset(parquet, format="parquet").to_table(columns=[CONFIDENCE, GENERATED_AT])
-    confidence = _column(table, CONFIDENCE).astype(np.float32).reshape(-1)
-    step = _column(table, GENERATED_AT).astype(np.int64).reshape(-1)
+    confidence = table_column(table, CONFIDENCE).astype(np.float32).reshape(-1)
+    step = table_column(table, GENERATED_AT).astype(np.int64).reshape(-1)
     if not np.isfinite(confidence).all() or len(confidence) != len(arrays.observations):
         raise DatasetValidationError(f"{root}: '{CONFIDENCE}' must be finite with one value per frame")
     return PseudoExperts(arrays.observations, arrays.actions, confidence, step)
