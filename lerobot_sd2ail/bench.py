@@ -26,6 +26,7 @@ from pathlib import Path
 
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.datasets import METADATA_PATH, DatasetValidationError
+from lerobot_sd2ail.train_args import check_train_args
 
 TASKS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5", "ant": "Ant-v5"}
 VARIANTS: dict[str, tuple[str, list[str]]] = {  # name -> (table label, lerobot-train switches)
@@ -163,6 +164,12 @@ class Bench:
         argv += VARIANTS[run.variant][1]
         argv += [f"--policy.diffusion_steps={run.diffusion_steps}"] if run.diffusion_steps is not None else []
         return argv + self.train_args
+
+    def check_commands(self) -> None:
+        """Parse the command of each (task, variant, T) of the plan as lerobot-train would, before any run starts
+        (seeds and trajectory counts change only the bench's own arguments)."""
+        for run in {(r.task, r.variant, r.diffusion_steps): r for r in reversed(self.runs)}.values():
+            check_train_args(self.command(run)[1:])
 
     def record(self, run: Run) -> dict:
         path = self.run_dir(run) / RUN_FILE
@@ -329,47 +336,7 @@ def plan(args: argparse.Namespace) -> Bench:
     out = args.out.resolve()
     archive = load_archive(out, experts)
     bench = Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, archive)
-    for run in {r.variant: r for r in reversed(runs)}.values():  # one command per variant, before any run starts
-        check_train_command(bench.command(run)[1:])
     return bench
-
-
-def check_train_command(args: list[str]) -> None:
-    """Parse lerobot-train `args` as it does (draccus with the plugin's config checks); a BenchError naming the first
-    problem (an unknown argument, a value outside its range) instead of runs that each fail on it."""
-    import contextlib
-    import io
-
-    import draccus
-    from lerobot.configs.train import TrainPipelineConfig
-
-    import lerobot_sd2ail  # noqa: F401  (registers the sd2ail policy and mujoco env types)
-
-    config_path = next(a.partition("=")[2] for a in args if a.startswith("--config_path="))
-    rest = [a for a in args if not a.startswith("--config_path=")]
-    usage = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(usage):
-            draccus.parse(TrainPipelineConfig, config_path=config_path, args=rest)
-    except SystemExit:  # argparse: an unknown or malformed argument, told on stderr after the usage text
-        reason = usage.getvalue().strip().splitlines()[-1].partition("error: ")[2]
-        raise BenchError(f"lerobot-train would refuse the arguments: {reason}") from None
-    except Exception as e:  # noqa: BLE001 (draccus wraps every decoding or config error)
-        raise BenchError(f"lerobot-train would refuse the arguments: {_decoding_reason(e)}") from None
-
-
-def _decoding_reason(error: BaseException) -> str:
-    """The plugin's own message in draccus's chain of wrappers, else the innermost DecodingError's (the field)."""
-    from draccus.utils import DecodingError
-
-    from lerobot_sd2ail.errors import plugin_error_in_chain
-
-    if (found := plugin_error_in_chain(error)) is not None:
-        return str(found)
-    innermost, seen = error, error
-    while (seen := seen.__cause__ or seen.__context__) is not None:
-        innermost = seen if isinstance(seen, DecodingError) else innermost
-    return str(innermost).strip().splitlines()[0]
 
 
 def portable(argv: list[str]) -> list[str]:

@@ -60,6 +60,10 @@ def _seed(text: str) -> int:
     return _integer(text, 0)
 
 
+def _index(text: str) -> int:
+    return _integer(text, 0)
+
+
 def _threshold(text: str) -> float:
     """An admission threshold tau in (0, 1): D lies in (0, 1), so tau <= 0 admits everything and tau >= 1 nothing."""
     try:
@@ -198,8 +202,9 @@ def _start_frames(args: argparse.Namespace, policy: Any, source: str) -> tuple[t
     chains start, for the dataset's metadata)."""
     start = args.start or policy.config.synthesis_start
     if start == "noise":
-        if args.expert_dataset is not None:
-            raise InputError("--expert-dataset is only used with --start experts (this sampling starts from N(0, I))")
+        if args.expert_dataset is not None or args.expert_episodes is not None:
+            raise InputError("--expert-dataset and --expert-episodes are only used with --start experts (this "
+                             "sampling starts from N(0, I))")
         return None, "N(0, I)"
     if args.expert_dataset is None:
         how = "--start experts" if args.start else f"{source} was trained with synthesis_start=experts"
@@ -225,7 +230,7 @@ def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--start", choices=("noise", "experts"), help="x_T of the reverse chains: N(0, I), or "
                         "expert frames noised to step T (default: the checkpoint's synthesis_start)")
     parser.add_argument("--expert-dataset", type=Path, help="expert LeRobotDataset of the task (with --start experts)")
-    parser.add_argument("--expert-episodes", type=_seed, nargs="+", help="its episodes to start from (default: all)")
+    parser.add_argument("--expert-episodes", type=_index, nargs="+", help="its episodes to start from (default: all)")
     parser.add_argument("--seed", type=_seed, default=0, help="torch seed of the sampling")
     parser.add_argument("--batch-size", type=_positive_int, default=1024, help="candidates per reverse-diffusion pass")
     parser.add_argument("--max-candidates", type=_positive_int, help="give up after this many (default 100 x N)")
@@ -261,6 +266,8 @@ def add_push(subparsers: argparse._SubParsersAction) -> None:
 
 def run_bench(args: argparse.Namespace) -> int:
     bench = plan(args)
+    if not args.report_only:  # a report reads the runs as they are, whatever their arguments now parse to
+        bench.check_commands()
     if args.dry_run:
         states = [bench.state(run) for run in bench.runs]
         for run, state in zip(bench.runs, states, strict=True):

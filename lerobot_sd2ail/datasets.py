@@ -215,7 +215,7 @@ def validate_arrays(
 ) -> None:
     """Check expert frames against `task`'s spaces: dims, dtypes, finite values, episode lengths, action bounds."""
     check_arrays(np.asarray(observations), np.asarray(actions), episode_lengths, task,
-                  data_format(task, task_kwargs), None if rewards is None else np.asarray(rewards))
+                 data_format(task, task_kwargs), None if rewards is None else np.asarray(rewards))
 
 
 def read_sd2ail_metadata(root: str | Path) -> dict | None:

@@ -48,6 +48,8 @@ def synthesize(
     one confidence pass.
     """
     x0_start = None
+    if start_frames is not None and start != "experts":
+        raise ValueError("start_frames are the x_0 of the experts start; got start='noise'")
     if start == "experts":
         pool = real_experts if start_frames is None else start_frames
         if pool is None:

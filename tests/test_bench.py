@@ -130,6 +130,25 @@ def test_train_arguments_lerobot_train_would_refuse_are_one_line_errors_before_a
     assert not out.exists()
 
 
+def test_train_arguments_lerobot_train_accepts_pass_the_check_and_each_task_variant_and_t_is_parsed(
+        hopper_demos, tmp_path, capsys, monkeypatch):
+    """lerobot's own parser: plugin-discovery arguments are accepted (draccus alone would refuse them); the check
+    parses one command per (task, variant, T), whatever the seeds."""
+    from lerobot_sd2ail import bench as bench_module
+
+    argv = bench_argv(tmp_path / "out", hopper_demos)
+    own, train_args = argv[: argv.index("--")], argv[argv.index("--") :]
+    plugin = ["--env.discover_packages_path=lerobot_sd2ail", "--eval.n_episodes=3"]
+    assert main([*own, "--dry-run", *train_args, *plugin]) == 0, capsys.readouterr().err
+    parsed: list[list[str]] = []
+    monkeypatch.setattr(bench_module, "check_train_args", parsed.append)
+    assert main([*own, "--seeds", "0", "1", "2", "--diffusion-steps", "5", "10", "--dry-run", *train_args]) == 0
+    keys = [(a for a in args if a.startswith("--policy.diffusion_steps=")) for args in parsed]
+    assert sorted(next(k, "") for k in keys) == ["--policy.diffusion_steps=10", "--policy.diffusion_steps=10",
+                                                 "--policy.diffusion_steps=5", "--policy.diffusion_steps=5"]
+    assert not (tmp_path / "out").exists()
+
+
 def test_machine_names_the_cpu_and_whether_it_has_native_bf16():
     info = machine()
     assert info | {"torch": Version(info["torch"]).public} == reference_machine()

@@ -112,7 +112,9 @@ def test_synthesize_starts_where_the_checkpoint_was_trained_to_start(hopper_demo
     err = capsys.readouterr().err
     assert "was trained with synthesis_start=experts: pass --expert-dataset ROOT" in err and err.count("\n") == 1
     assert main(argv("stray", "--start", "noise", "--expert-dataset", str(hopper_demos))) == 2
-    assert "--expert-dataset is only used with --start experts" in capsys.readouterr().err
+    assert "--expert-dataset and --expert-episodes are only used with --start experts" in capsys.readouterr().err
+    assert main(argv("stray", "--start", "noise", "--expert-episodes", "0")) == 2
+    assert "are only used with --start experts" in capsys.readouterr().err
     assert not (tmp_path / "none").exists() and not (tmp_path / "stray").exists()
 
     assert main(argv("experts", "--expert-dataset", str(hopper_demos), "--expert-episodes", "1")) == 0
