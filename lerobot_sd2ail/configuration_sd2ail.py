@@ -22,6 +22,7 @@ REWARD_SOURCES = ("discriminator", "env")
 INFERENCE_PRECISIONS = ("auto", "bfloat16", "float32")
 DISCRIMINATOR_TYPES = ("diffusion", "mlp")
 SYNTHESIS_STARTS = ("noise", "experts")
+BC_LOSSES = ("nll", "mse")
 COMPILE_MIN_UPDATES = 20_000  # compile_model=None compiles runs of at least this many updates
 
 # every numeric option and its range; None: the option may be unset
@@ -128,10 +129,13 @@ class SD2AILConfig(PreTrainedConfig):
     ignore_terminations: bool = False  # True: the reference's no_terminal (bootstrap through falls); task presets
     fallen_tail_steps: int | None = None  # with ignore_terminations: end an episode K steps after its first
     # termination, stored as a truncation (bootstrapped), so the replay holds far fewer fallen frames (deviation)
-    # behaviour-cloning term on the actor (deviation): loss_pi + lambda * -log pi(a_E|s_E) on a batch of real expert
-    # frames, lambda going linearly from bc_weight to 0 over bc_anneal_steps updates (0: off, the paper)
+    # behaviour-cloning term on the actor (deviation): loss_pi + lambda * L_BC on a batch of real expert frames,
+    # lambda going linearly from bc_weight to 0 over bc_anneal_steps updates (0: off, the paper). bc_loss: "nll" =
+    # -log pi(a_E|s_E) (also sharpens sigma, against the temperature's entropy target); "mse" = ||tanh(mu(s_E)) -
+    # a_E||^2 summed over action dims (the mean action only)
     bc_weight: float = 0.0
     bc_anneal_steps: int = 50_000
+    bc_loss: str = "nll"
     action_low: list[float] | None = None  # env action bounds (filled from the env's action space)
     action_high: list[float] | None = None
     obs_std_floor: float = 1e-2  # lower bound on the expert std used to normalise observations
@@ -226,6 +230,8 @@ class SD2AILConfig(PreTrainedConfig):
             raise ConfigError(f"discriminator_type must be one of {DISCRIMINATOR_TYPES}, got '{kind}'")
         if self.synthesis_start not in SYNTHESIS_STARTS:
             raise ConfigError(f"synthesis_start must be one of {SYNTHESIS_STARTS}, got '{self.synthesis_start}'")
+        if self.bc_loss not in BC_LOSSES:
+            raise ConfigError(f"bc_loss must be one of {BC_LOSSES}, got '{self.bc_loss}'")
         if self.fallen_tail_steps is not None and (self.fallen_tail_steps < 0 or not self.ignore_terminations):
             raise ConfigError(f"fallen_tail_steps must be >= 0 and needs ignore_terminations=true, got "
                               f"{self.fallen_tail_steps}")

@@ -237,9 +237,9 @@ class SD2AILPolicy(PreTrainedPolicy):
         loss_pi, loss_alpha, log_pi = self.sac.actor_and_temperature_loss(obs)
         total = total + loss_q + loss_pi + loss_alpha
         lam_bc = self.bc_coefficient()
-        if lam_bc > 0:  # annealed BC term (a deviation): + lambda * -log pi(a_E|s_E)
+        if lam_bc > 0:  # annealed BC term (a deviation): + lambda * L_BC(s_E, a_E)
             _, x_bc, _ = run.experts.sample(cfg.agent_batch_size, eta=0.0)
-            loss_bc = -self.sac.actor.log_prob(x_bc[:, : cfg.obs_dim], x_bc[:, cfg.obs_dim :]).mean()
+            loss_bc = self.sac.actor.bc_loss(x_bc[:, : cfg.obs_dim], x_bc[:, cfg.obs_dim :], cfg.bc_loss)
             total = total + lam_bc * loss_bc
             metrics.update(loss_bc=loss_bc.detach(), bc_weight=lam_bc)
         run.updates += 1

@@ -51,6 +51,13 @@ class TanhGaussianActor(nn.Module):
         u = torch.atanh(action.clamp(-1.0 + 1e-6, 1.0 - 1e-6))
         return tanh_gaussian_log_prob(u, mean, log_std)
 
+    def bc_loss(self, obs: Tensor, action: Tensor, kind: str) -> Tensor:
+        """Behaviour cloning of actions in (-1, 1): "nll" = -log pi(a|s); "mse" = ||tanh(mu(s)) - a||^2 summed over
+        action dims (sigma untouched), each a batch mean."""
+        if kind == "nll":
+            return -self.log_prob(obs, action).mean()
+        return (self.deterministic(obs) - action).pow(2).sum(-1).mean()
+
 
 def tanh_gaussian_log_prob(u: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
     """log N(u; mean, std) - sum log(1 - tanh(u)^2), the latter as 2 (log 2 - u - softplus(-2u))."""

@@ -39,6 +39,7 @@ REFUSED = [
     ({"torch_threads": 0}, "torch_threads must be an integer >= 1 (or unset), got 0"),
     ({"bc_anneal_steps": 0}, "bc_anneal_steps " + INT.format(1, 0)),
     ({"bc_weight": -1.0}, "bc_weight " + NUM.format("[0, inf)", -1.0)),
+    ({"bc_loss": "l1"}, "bc_loss must be one of ('nll', 'mse'), got 'l1'"),
     ({"obs_std_floor": 0.0}, "obs_std_floor " + NUM.format("(0, inf)", 0.0)),
     ({"beta_start": 0.0}, "beta_start " + NUM.format("(0, 1)", 0.0)),
     ({"beta_end": 1.0}, "beta_end " + NUM.format("(0, 1)", 1.0)),

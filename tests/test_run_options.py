@@ -213,3 +213,26 @@ def test_the_bc_term_raises_the_actors_likelihood_of_expert_actions_and_anneals_
     updates = [(lam, "loss_bc" in m) for lam, m in logged[5.0][19:]]  # the 20th env step makes the first update
     assert [lam for lam, _ in updates[:3]] == pytest.approx([5.0, 5.0 * 59 / 60, 5.0 * 58 / 60])
     assert all(has for lam, has in updates[:60]) and not any(has for _, has in updates[60:])
+
+
+def test_the_mse_bc_term_pulls_the_mean_action_to_the_experts_and_leaves_sigma_alone(hopper_demos):
+    """bc_loss=mse: the deterministic action nears the expert actions (vs no BC term, same seed) while sigma gets no
+    gradient from the term; bc_loss=nll moves sigma (it sharpens pi on the expert actions)."""
+    error, sigma_grad = {}, {}
+    for weight, kind in ((0.0, "mse"), (5.0, "mse"), (5.0, "nll")):
+        torch.manual_seed(0)
+        policy = make(hopper_demos, bc_weight=weight, bc_loss=kind, bc_anneal_steps=1000)
+        trainer = Trainer(policy)
+        for _ in range(120):
+            trainer.step()
+        obs_dim = policy.config.obs_dim
+        x = policy.online_run.expert_frames()
+        with torch.no_grad():
+            error[weight, kind] = float((policy.sac.actor.deterministic(x[:, :obs_dim]) - x[:, obs_dim:]).pow(2).mean())
+        actor = policy.sac.actor
+        actor.zero_grad()
+        actor.bc_loss(x[:, :obs_dim], x[:, obs_dim:], kind).backward()
+        head = actor.head.weight.grad  # rows [:act_dim] give the mean, [act_dim:] the log std
+        sigma_grad[kind] = float(head[head.shape[0] // 2 :].abs().sum())
+    assert error[5.0, "mse"] < 0.7 * error[0.0, "mse"], error  # 0.12 vs 0.27 (seed 0)
+    assert sigma_grad["mse"] == 0.0 and sigma_grad["nll"] > 0.0
