@@ -89,7 +89,7 @@ def run_results(bench: Bench, run: Run) -> dict:
     missing = [s for s in range(eval_freq, steps + 1, eval_freq) if s not in got] if status == "done" else []
     return {"key": run.key, "task": run.task, "env": TASKS[run.task], "trajectories": run.trajectories,
             "variant": run.variant, "label": run.label, "diffusion_steps": run.diffusion_steps, "seed": run.seed,
-            "args": portable(record["argv"]) if "argv" in record else None, "launches": record.get("launches"),
+            "args": portable(record["argv"]) if "argv" in record else None, "launches": _launches(record),
             "status": status, "steps": steps, "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
             "analysis": [{k: _finite(v) if k != "env_steps" else v for k, v in m.items()} for m in metrics],
             "log": relative(log, bench.out)}
@@ -277,3 +277,12 @@ def write_report(bench: Bench) -> list[Path]:
     for (task, n), runs in groups.items():
         paths += plot_group(bench.out, task, n, runs, results["tasks"][task]["expert_return"])
     return paths
+
+
+def _launches(record: dict) -> list[dict] | None:
+    """Each start or resume of a run with its date and machine (run.json keeps the time of day; the report only
+    the date, as every machine-dependent number in it)."""
+    launches = record.get("launches")
+    if launches is None:
+        return None
+    return [{"state": launch["state"], "date": launch["at"][:10], "machine": launch["machine"]} for launch in launches]

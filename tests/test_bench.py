@@ -179,7 +179,7 @@ def test_interrupted_runs_are_checkpointed_then_resumed(bench: dict):
         assert run["log"] == f"runs/{run['key']}/train.log"
         headers = re.findall(r"^=== bench (\w+) (.+?): ", (bench["out"] / run["log"]).read_text(), re.MULTILINE)
         assert [state for state, _ in headers] == ["fresh", "resume"]
-        assert [(launch["state"], launch["at"]) for launch in run["launches"]] == headers
+        assert [(launch["state"], launch["date"]) for launch in run["launches"]] == [(s, at[:10]) for s, at in headers]
         assert all(launch["machine"] | {"torch": Version(launch["machine"]["torch"]).public} == reference_machine()
                    for launch in run["launches"])
         assert run["missing_evals"] == [] and all(e["n_episodes"] == 2 for e in run["evals"])
