@@ -56,11 +56,7 @@ def _positive_int(text: str) -> int:
     return _integer(text, 1)
 
 
-def _seed(text: str) -> int:
-    return _integer(text, 0)
-
-
-def _index(text: str) -> int:
+def _non_negative_int(text: str) -> int:
     return _integer(text, 0)
 
 
@@ -108,7 +104,7 @@ def add_record(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--policy.path", dest="policy", required=True,
                         help="LeRobot checkpoint folder or module:function (obs -> action)")
     parser.add_argument("--episodes", type=_positive_int, required=True, help="number of episodes to record")
-    parser.add_argument("--seed", type=_seed, default=0, help="episode i is reset with seed + i")
+    parser.add_argument("--seed", type=_non_negative_int, default=0, help="episode i is reset with seed + i")
     parser.add_argument("--max-steps", type=_positive_int, help="episode time limit (default: the task's)")
     parser.add_argument("--deterministic", action="store_true", help="pass deterministic=True to the policy")
     parser.add_argument("--clip-actions", action="store_true",
@@ -230,8 +226,9 @@ def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--start", choices=("noise", "experts"), help="x_T of the reverse chains: N(0, I), or "
                         "expert frames noised to step T (default: the checkpoint's synthesis_start)")
     parser.add_argument("--expert-dataset", type=Path, help="expert LeRobotDataset of the task (with --start experts)")
-    parser.add_argument("--expert-episodes", type=_index, nargs="+", help="its episodes to start from (default: all)")
-    parser.add_argument("--seed", type=_seed, default=0, help="torch seed of the sampling")
+    parser.add_argument("--expert-episodes", type=_non_negative_int, nargs="+",
+                        help="its episodes to start from (default: all)")
+    parser.add_argument("--seed", type=_non_negative_int, default=0, help="torch seed of the sampling")
     parser.add_argument("--batch-size", type=_positive_int, default=1024, help="candidates per reverse-diffusion pass")
     parser.add_argument("--max-candidates", type=_positive_int, help="give up after this many (default 100 x N)")
     parser.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
