@@ -214,8 +214,10 @@ def check(command: Command, out: Path, monkeypatch) -> str:
                 return "ran (by the outputs fixture)"
             run([str(BIN / program), *fresh(argv, out, command.source)[1:], *SYNTHESIZE_SMALL], env)
             return "ran"
-        if verb == "bench":
-            run([str(BIN / program), *argv[1:], *([] if "--dry-run" in argv else ["--dry-run"])], env)
+        if verb == "bench":  # --dry-run among the bench's own options, before any `--` (lerobot-train's arguments)
+            own = argv[1:argv.index("--")] if "--" in argv else argv[1:]
+            rest = argv[1 + len(own):]
+            run([str(BIN / program), *own, *([] if "--dry-run" in own else ["--dry-run"]), *rest], env)
             return "ran (--dry-run)"
         return "parsed"
     if program == "python" and argv[1:3] == ["-m", "pytest"]:
