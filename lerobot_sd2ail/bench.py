@@ -335,8 +335,7 @@ def plan(args: argparse.Namespace) -> Bench:
     runs = list(dict.fromkeys(runs))
     out = args.out.resolve()
     archive = load_archive(out, experts)
-    bench = Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, archive)
-    return bench
+    return Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, archive)
 
 
 def portable(argv: list[str]) -> list[str]:

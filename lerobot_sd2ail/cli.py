@@ -205,10 +205,10 @@ def _start_frames(args: argparse.Namespace, policy: Any, source: str) -> tuple[t
     if args.expert_dataset is None:
         how = "--start experts" if args.start else f"{source} was trained with synthesis_start=experts"
         raise InputError(f"{how}: pass --expert-dataset ROOT (the expert frames to noise), or --start noise")
-    from lerobot_sd2ail.datasets import load_expert_arrays
+    from lerobot_sd2ail.datasets import validate_expert_dataset
 
-    arrays = load_expert_arrays("local/experts", args.expert_dataset, args.expert_episodes, policy.config.env_task,
-                                policy.config.env_task_kwargs)
+    arrays = validate_expert_dataset(args.expert_dataset, policy.config.env_task, policy.config.env_task_kwargs,
+                                     args.expert_episodes)
     episodes = "all episodes" if args.expert_episodes is None else f"episodes {args.expert_episodes}"
     frames = policy.model_input(arrays.observations, arrays.actions)
     return frames, f"{len(frames)} expert frames of {args.expert_dataset} ({episodes}) noised to step T"
