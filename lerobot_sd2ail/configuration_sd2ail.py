@@ -37,7 +37,7 @@ INTERVALS = {
     "obs_std_floor": "(0, inf)", "beta_start": "(0, 1)", "beta_end": "(0, 1)", "disc_lr": "(0, inf)",
     "gradient_penalty_weight": "[0, inf)", "reward_eps": "(0, 0.5)", "reward_scale": "(0, inf)", "tau_init": "[0, 1]",
     "zeta": "[0, inf)", "eta_start": "[0, 1]", "eta_end": "[0, 1]", "priority_eps": "(0, 1]", "actor_lr": "(0, inf)",
-    "critic_lr": "(0, inf)", "temperature_lr": "(0, inf)", "discount": "[0, 1]", "polyak_tau": "(0, 1]",
+    "critic_lr": "(0, inf)", "temperature_lr": "[0, inf)", "discount": "[0, 1]", "polyak_tau": "(0, 1]",
     "init_temperature": "(0, inf)", "target_entropy_scale": "(-inf, inf)", "log_std_min": "(-inf, inf)",
     "log_std_max": "(-inf, inf)", "actor_mean_reg": "[0, inf)", "actor_log_std_reg": "[0, inf)",
     "bc_weight": "[0, inf)",
@@ -180,11 +180,11 @@ class SD2AILConfig(PreTrainedConfig):
     critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
-    temperature_lr: float = 3e-4
+    temperature_lr: float = 3e-4  # 0: alpha stays at init_temperature (no tuning)
     sac_betas: tuple[float, float] = (0.25, 0.999)  # reference code; plain-SAC expert presets use (0.9, 0.999)
     discount: float = 0.99  # gamma
     polyak_tau: float = 0.005  # target networks: theta' <- tau theta + (1 - tau) theta'
-    init_temperature: float = 0.2  # alpha_0, tuned automatically
+    init_temperature: float = 0.2  # alpha_0, tuned automatically unless temperature_lr = 0
     target_entropy_scale: float = 0.5  # target entropy = -scale * |A| (reference: -|A|/2)
     log_std_min: float = -20.0
     log_std_max: float = 2.0

@@ -55,7 +55,7 @@ REFUSED = [
     ({"priority_eps": 0.0}, "priority_eps " + NUM.format("(0, 1]", 0.0)),
     ({"actor_lr": 0.0}, "actor_lr " + NUM.format("(0, inf)", 0.0)),
     ({"critic_lr": math.inf}, "critic_lr " + NUM.format("(0, inf)", math.inf)),
-    ({"temperature_lr": math.nan}, "temperature_lr " + NUM.format("(0, inf)", math.nan)),
+    ({"temperature_lr": math.nan}, "temperature_lr " + NUM.format("[0, inf)", math.nan)),
     ({"discount": 1.01}, "discount " + NUM.format("[0, 1]", 1.01)),
     ({"polyak_tau": 0.0}, "polyak_tau " + NUM.format("(0, 1]", 0.0)),
     ({"polyak_tau": math.nan}, "polyak_tau " + NUM.format("(0, 1]", math.nan)),

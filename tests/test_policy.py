@@ -142,6 +142,15 @@ def test_every_variant_builds_and_trains(hopper_demos, overrides, name):
     assert ("d_real" in metrics) == (name not in ("SAC (env reward)", "BC"))
 
 
+def test_temperature_lr_zero_keeps_alpha_fixed(hopper_demos):
+    tuned = make(hopper_demos, init_temperature=0.1)
+    fixed = make(hopper_demos, init_temperature=0.1, temperature_lr=0.0)
+    train_steps(tuned, 30)
+    train_steps(fixed, 30)
+    assert tuned.sac.alpha.item() != pytest.approx(0.1, rel=1e-6)
+    assert fixed.sac.alpha.item() == pytest.approx(0.1, rel=1e-6)
+
+
 def test_observation_statistics_come_from_the_selected_episodes_only(hopper_demos):
     from lerobot_sd2ail.datasets import load_expert_arrays
 
