@@ -186,6 +186,7 @@ class SD2AILConfig(PreTrainedConfig):
     polyak_tau: float = 0.005  # target networks: theta' <- tau theta + (1 - tau) theta'
     init_temperature: float = 0.2  # alpha_0, tuned automatically unless temperature_lr = 0
     target_entropy_scale: float = 0.5  # target entropy = -scale * |A| (reference: -|A|/2)
+    entropy_backup: bool = True  # False: the critic target drops -alpha log pi(a'|s') (deviation; the actor keeps it)
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     actor_mean_reg: float = 1e-3  # + w E[mu(s)^2] on the pre-tanh mean (reference: rlkit SAC's policy_mean_reg_weight)

@@ -112,6 +112,7 @@ class SAC(nn.Module):
         self.log_alpha = nn.Parameter(torch.tensor(math.log(config.init_temperature)))
         self.target_entropy = -config.target_entropy_scale * action_dim
         self.discount = config.discount
+        self.entropy_backup = config.entropy_backup
         self.polyak_tau = config.polyak_tau
         self.mean_reg, self.log_std_reg = config.actor_mean_reg, config.actor_log_std_reg
 
@@ -120,11 +121,14 @@ class SAC(nn.Module):
         return self.log_alpha.exp().detach()
 
     def critic_loss(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, done: Tensor) -> Tensor:
-        """sum_i E[(Q_i(s,a) - y)^2], y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))."""
+        """sum_i E[(Q_i(s,a) - y)^2], y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s')); without
+        `entropy_backup` the target drops the entropy term: y = r + gamma (1 - d) min_i Q'_i(s', a')."""
         with torch.no_grad():
             next_action, next_log_pi = self.actor.sample(next_obs)
-            q_next = self.critic_target(next_obs, next_action).min(dim=0).values
-            y = reward + self.discount * (1.0 - done) * (q_next - self.alpha * next_log_pi)
+            v_next = self.critic_target(next_obs, next_action).min(dim=0).values
+            if self.entropy_backup:
+                v_next = v_next - self.alpha * next_log_pi
+            y = reward + self.discount * (1.0 - done) * v_next
         return (self.critic(obs, action) - y).pow(2).mean(dim=1).sum()
 
     def actor_and_temperature_loss(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:

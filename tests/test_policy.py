@@ -67,6 +67,22 @@ def test_sac_losses_by_hand(hopper_demos):
     assert loss_alpha.item() == pytest.approx(expected_alpha.item(), rel=1e-5)
 
 
+def test_critic_target_without_the_entropy_backup(hopper_demos):
+    sac = make(hopper_demos, reward_source="env", entropy_backup=False).sac
+    torch.manual_seed(0)
+    obs, act, nxt = torch.randn(5, 11), torch.rand(5, 3) * 2 - 1, torch.randn(5, 11)
+    rew, done = torch.randn(5), torch.tensor([0.0, 1.0, 0.0, 0.0, 0.0])
+    torch.manual_seed(1)
+    loss_q = sac.critic_loss(obs, act, rew, nxt, done)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        a2, _ = sac.actor.sample(nxt)
+        y = rew + 0.99 * (1 - done) * torch.minimum(*sac.critic_target(nxt, a2))  # no -alpha log pi(a'|s')
+        q1, q2 = sac.critic(obs, act)
+        expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
+    assert loss_q.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
 def grads(module: torch.nn.Module) -> list[torch.Tensor | None]:
     return [p.grad for p in module.parameters()]
 
