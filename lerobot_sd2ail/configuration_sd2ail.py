@@ -178,6 +178,7 @@ class SD2AILConfig(PreTrainedConfig):
     # --- SAC learner ---
     actor_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
     critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
+    critic_layer_norm: bool = False  # LayerNorm before each hidden ReLU of the critics (deviation; RLPD's critic)
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     temperature_lr: float = 3e-4  # 0: alpha stays at init_temperature (no tuning)

@@ -44,7 +44,8 @@ logger = logging.getLogger(__name__)
 SUMMARY_FILE = "sd2ail_summary.json"  # beside config.json in pretrained_model/ (and so on the Hub)
 TAU_CHUNK = 4096  # expert frames per all-T confidence pass when computing tau
 SWITCHES = ("use_pseudo_experts", "use_pedr", "discriminator_type", "reward_source", "behavior_cloning",
-            "synthesis_start", "fallen_tail_steps", "bc_weight", "bc_loss", "entropy_backup", "temperature_lr")
+            "synthesis_start", "fallen_tail_steps", "bc_weight", "bc_loss", "entropy_backup", "temperature_lr",
+            "critic_layer_norm")
 
 
 def _reason(e: BaseException, endpoint: str) -> str:

@@ -81,12 +81,14 @@ class EnsembleLinear(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Q_1, Q_2 fused into one ensemble MLP: (s, a) -> (2, B)."""
+    """Q_1, Q_2 fused into one ensemble MLP: (s, a) -> (2, B); `layer_norm` normalises every hidden layer's
+    pre-activations (no affine parameters), which bounds how far Q extrapolates off the replay's (s, a)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], ensemble: int = 2):
+    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], ensemble: int = 2, layer_norm: bool = False):
         super().__init__()
         dims = [obs_dim + action_dim, *hidden, 1]
         self.ensemble = ensemble
+        self.layer_norm = layer_norm
         self.layers = nn.ModuleList(EnsembleLinear(ensemble, i, o) for i, o in zip(dims[:-1], dims[1:], strict=True))
 
     def forward(self, obs: Tensor, action: Tensor, detach_params: bool = False) -> Tensor:
@@ -95,7 +97,7 @@ class TwinCritic(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x, detach_params)
             if i < len(self.layers) - 1:
-                x = F.relu(x)
+                x = F.relu(F.layer_norm(x, x.shape[-1:]) if self.layer_norm else x)
         return x.squeeze(-1)
 
 
@@ -107,7 +109,7 @@ class SAC(nn.Module):
         self.actor = TanhGaussianActor(
             obs_dim, action_dim, config.actor_hidden_dims, config.log_std_min, config.log_std_max
         )
-        self.critic = TwinCritic(obs_dim, action_dim, config.critic_hidden_dims)
+        self.critic = TwinCritic(obs_dim, action_dim, config.critic_hidden_dims, layer_norm=config.critic_layer_norm)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(config.init_temperature)))
         self.target_entropy = -config.target_entropy_scale * action_dim

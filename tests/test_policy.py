@@ -83,6 +83,21 @@ def test_critic_target_without_the_entropy_backup(hopper_demos):
     assert loss_q.item() == pytest.approx(expected.item(), rel=1e-5)
 
 
+def test_layer_norm_critic_by_hand():
+    from lerobot_sd2ail.sac import TwinCritic
+
+    critic = TwinCritic(4, 2, [8, 8], layer_norm=True)
+    obs, act = torch.randn(5, 4), torch.rand(5, 2) * 2 - 1
+    for i, q in enumerate(critic(obs, act)):
+        x = torch.cat([obs, act], -1)
+        for j, layer in enumerate(critic.layers):
+            x = x @ layer.weight[i] + layer.bias[i]
+            if j < len(critic.layers) - 1:
+                mean, var = x.mean(-1, keepdim=True), x.var(-1, unbiased=False, keepdim=True)
+                x = torch.relu((x - mean) / torch.sqrt(var + 1e-5))
+        assert torch.allclose(q, x.squeeze(-1), atol=1e-5)
+
+
 def grads(module: torch.nn.Module) -> list[torch.Tensor | None]:
     return [p.grad for p in module.parameters()]
 
