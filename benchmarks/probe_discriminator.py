@@ -1,13 +1,15 @@
-"""Where a trained discriminator puts its confidence: all-T D(s, a) along the expert episode and the policy's rollout.
+"""Where a trained discriminator puts its confidence, and its critic its values: D(s, a) and Q(s, a) along the expert
+episode, the policy's rollout and the replay.
 
 Prints and writes (``--out``) per-segment means of D for three sets of (s, a): the imitated expert episode, the expert
 states paired with the policy's own deterministic actions, and one deterministic rollout of the policy in the env
-(Gymnasium semantics), with that rollout's env return, length and mean forward velocity per segment. With the run's
-replay buffer beside the checkpoint (``../sd2ail_state``) it adds, per tenth of the buffer in storage order (collection
-order until the ring buffer wraps at its capacity, 1M by default), the mean
-D, env reward and share of healthy states (the env's own z/angle/state ranges on the observation: Hopper, Walker2d,
-Ant). With a diffusion discriminator it also probes synthesis: fresh reverse-diffusion candidates and (if saved) the
-pseudo-expert buffer against tau = mean all-T D of the expert episode, the admission rule of a run's updates.
+(Gymnasium semantics), with that rollout's env return, length, mean forward velocity and mean Q per segment, and the
+mean Q on the expert episode. With the run's replay buffer beside the checkpoint (``../sd2ail_state``) it adds, per
+tenth of the buffer in storage order (collection order until the ring buffer wraps at its capacity, 1M by default),
+the mean D, env reward, share of healthy states (the env's own z/angle/state ranges on the observation: Hopper,
+Walker2d, Ant) and mean Q on the healthy and on the fallen states. With a diffusion discriminator it also probes
+synthesis: fresh reverse-diffusion candidates and (if saved) the pseudo-expert buffer against tau = mean all-T D of
+the expert episode, the admission rule of a run's updates. Q is the critic's min_i Q_i(s, a).
 
 usage: python benchmarks/probe_discriminator.py --checkpoint RUN/checkpoints/150000/pretrained_model \
            --dataset data/hopper_expert --episode 0 --out probe.json
@@ -74,18 +76,28 @@ def healthy(task: str, task_kwargs: dict, obs: np.ndarray) -> np.ndarray | None:
 def replay_by_tenth(
     policy: SD2AILPolicy, t: dict[str, Tensor], per_tenth: int = 2000
 ) -> dict[str, list[float] | None]:
-    """D, env reward and healthy share of the agent replay buffer, per tenth in collection order (sampled)."""
+    """D, env reward, healthy share and Q on healthy / fallen states of the agent replay buffer, per tenth in collection
+    order (sampled)."""
     obs, action, reward = t["agent.obs"], t["agent.action"], t["agent.env_reward"]
     ok = healthy(policy.config.env_task, policy.config.env_task_kwargs, obs.numpy())
     rng = np.random.default_rng(0)
-    out: dict[str, list] = {"d": [], "env_reward": [], "healthy": []}
+    out: dict[str, list] = {"d": [], "env_reward": [], "healthy": [], "q_healthy": [], "q_fallen": []}
     for rows in np.array_split(np.arange(len(obs)), 10):
         rows = np.sort(rng.choice(rows, min(per_tenth, len(rows)), replace=False))
         d = policy.discriminator.confidence(torch.cat([policy.normalize_obs(obs[rows]), action[rows]], -1))
+        q = critic_value(policy, obs[rows], action[rows])
         out["d"].append(float(d.mean()))
         out["env_reward"].append(float(reward[rows].mean()))
         out["healthy"].append(float(ok[rows].mean()) if ok is not None else None)
+        for key, mask in (("q_healthy", ok[rows] if ok is not None else None),
+                          ("q_fallen", ~ok[rows] if ok is not None else None)):
+            out[key].append(float(q[torch.as_tensor(mask)].mean()) if mask is not None and mask.any() else None)
     return {"transitions": len(obs), **out}
+
+
+def critic_value(policy: SD2AILPolicy, obs: Tensor, unit_action: Tensor) -> Tensor:
+    """min_i Q_i(s, a) of raw observations and actions in [-1, 1] (the critic's input space)."""
+    return policy.sac.critic(policy.normalize_obs(obs), unit_action).min(dim=0).values
 
 
 def quantiles(values: Tensor) -> dict[str, float]:
@@ -153,6 +165,10 @@ def main() -> None:
         d_policy_actions = policy.confidence(s, policy.select_action({"observation.state": s})).numpy()
         run = rollout(policy, args.seed)
         d_rollout = policy.confidence(torch.as_tensor(run["obs"]), torch.as_tensor(run["action"])).numpy()
+        q_expert = critic_value(policy, s, policy.from_env_action(torch.as_tensor(expert.actions))).numpy()
+        q_rollout = critic_value(
+            policy, torch.as_tensor(run["obs"]), policy.from_env_action(torch.as_tensor(run["action"]))
+        ).numpy()
     result = {
         "checkpoint": relative(args.checkpoint),
         "dataset": relative(args.dataset),
@@ -162,6 +178,7 @@ def main() -> None:
             "frames": len(d_expert),
             "d_mean": float(d_expert.mean()),
             "d_segments": segments(d_expert, args.segment),
+            "q_mean": float(q_expert.mean()),
         },
         "expert_states_policy_actions": {
             "d_mean": float(d_policy_actions.mean()),
@@ -174,6 +191,7 @@ def main() -> None:
             "d_mean": float(d_rollout.mean()),
             "d_segments": segments(d_rollout, args.segment),
             "x_velocity_segments": segments(run["x_velocity"], args.segment),
+            "q_segments": segments(q_rollout, args.segment),
         },
     }
     buffers = args.checkpoint.parent / STATE_DIR / STATE_TENSORS
@@ -191,8 +209,10 @@ def main() -> None:
     r = result["rollout"]
     print(f"rollout: length {r['length']}, env return {r['env_return']:.1f}; x velocity per segment:",
           " ".join(f"{v:.2f}" for v in r["x_velocity_segments"]))
+    print(f"critic: Q mean {result['expert']['q_mean']:.1f} on the expert episode; per {args.segment} rollout frames:",
+          " ".join(f"{q:.1f}" for q in r["q_segments"]))
     if replay := result.get("replay"):
-        for key in ("d", "env_reward", "healthy"):
+        for key in ("d", "env_reward", "healthy", "q_healthy", "q_fallen"):
             values = " ".join("–" if v is None else f"{v:.3f}" for v in replay[key])
             print(f"replay ({replay['transitions']} transitions) {key} per tenth: {values}")
     if syn := result.get("synthesis"):

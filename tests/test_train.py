@@ -152,6 +152,13 @@ def test_probe_discriminator_on_the_checkpoint(trained: Path, hopper_demos: Path
     assert pseudo["fd_to_expert"] == pytest.approx(frechet_distance(state["pseudo.data"], x_expert))
     clamped = (state["pseudo.data"][:, policy.config.obs_dim :].abs() > 0.999).double().mean()
     assert pseudo["actions_clamped"] == pytest.approx(float(clamped))
+    with torch.no_grad():
+        q1, q2 = policy.sac.critic(x_expert[:, : policy.config.obs_dim], x_expert[:, policy.config.obs_dim :])
+        q_replay = torch.minimum(*policy.sac.critic(policy.normalize_obs(obs), state["agent.action"]))
+    assert probe["expert"]["q_mean"] == pytest.approx(float(torch.minimum(q1, q2).mean()), rel=1e-5)
+    assert replay["q_fallen"] == [None] * 10  # every replay state is healthy here
+    assert replay["q_healthy"] == pytest.approx([float(q.mean()) for q in q_replay.chunk(10)], rel=1e-5)
+    assert len(rollout["q_segments"]) == len(rollout["d_segments"])
 
     spec = importlib.util.spec_from_file_location("probe", PROBE)
     probe_module = importlib.util.module_from_spec(spec)
