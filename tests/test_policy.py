@@ -35,19 +35,7 @@ def train_steps(policy: SD2AILPolicy, n: int) -> tuple[torch.Tensor, dict]:
 def test_sac_losses_by_hand(hopper_demos):
     policy = make(hopper_demos, reward_source="env")
     sac = policy.sac
-    torch.manual_seed(0)
-    obs, act, nxt = torch.randn(5, 11), torch.rand(5, 3) * 2 - 1, torch.randn(5, 11)
-    rew, done = torch.randn(5), torch.tensor([0.0, 1.0, 0.0, 0.0, 1.0])
-    torch.manual_seed(1)
-    loss_q = sac.critic_loss(obs, act, rew, nxt, done)
-    torch.manual_seed(1)
-    with torch.no_grad():
-        a2, logp2 = sac.actor.sample(nxt)
-        q_next = torch.minimum(*sac.critic_target(nxt, a2))
-        y = rew + 0.99 * (1 - done) * (q_next - sac.alpha * logp2)
-        q1, q2 = sac.critic(obs, act)
-        expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
-    assert loss_q.item() == pytest.approx(expected.item(), rel=1e-5)
+    obs = check_critic_loss_by_hand(sac, entropy_backup=True)
 
     torch.manual_seed(2)
     loss_pi, loss_alpha, _ = sac.actor_and_temperature_loss(obs)
@@ -68,19 +56,25 @@ def test_sac_losses_by_hand(hopper_demos):
 
 
 def test_critic_target_without_the_entropy_backup(hopper_demos):
-    sac = make(hopper_demos, reward_source="env", entropy_backup=False).sac
+    check_critic_loss_by_hand(make(hopper_demos, reward_source="env", entropy_backup=False).sac, entropy_backup=False)
+
+
+def check_critic_loss_by_hand(sac, entropy_backup: bool) -> torch.Tensor:
+    """sac.critic_loss against y = r + gamma (1 - d) (min_i Q'_i(s', a') [- alpha log pi(a'|s')]); returns the obs."""
     torch.manual_seed(0)
     obs, act, nxt = torch.randn(5, 11), torch.rand(5, 3) * 2 - 1, torch.randn(5, 11)
-    rew, done = torch.randn(5), torch.tensor([0.0, 1.0, 0.0, 0.0, 0.0])
+    rew, done = torch.randn(5), torch.tensor([0.0, 1.0, 0.0, 0.0, 1.0])
     torch.manual_seed(1)
     loss_q = sac.critic_loss(obs, act, rew, nxt, done)
     torch.manual_seed(1)
     with torch.no_grad():
-        a2, _ = sac.actor.sample(nxt)
-        y = rew + 0.99 * (1 - done) * torch.minimum(*sac.critic_target(nxt, a2))  # no -alpha log pi(a'|s')
+        a2, logp2 = sac.actor.sample(nxt)
+        v_next = torch.minimum(*sac.critic_target(nxt, a2)) - (sac.alpha * logp2 if entropy_backup else 0.0)
+        y = rew + 0.99 * (1 - done) * v_next
         q1, q2 = sac.critic(obs, act)
         expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
     assert loss_q.item() == pytest.approx(expected.item(), rel=1e-5)
+    return obs
 
 
 def test_layer_norm_critic_by_hand():
