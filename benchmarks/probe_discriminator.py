@@ -89,8 +89,8 @@ def replay_by_tenth(
         out["d"].append(float(d.mean()))
         out["env_reward"].append(float(reward[rows].mean()))
         out["healthy"].append(float(ok[rows].mean()) if ok is not None else None)
-        for key, mask in (("q_healthy", ok[rows] if ok is not None else None),
-                          ("q_fallen", ~ok[rows] if ok is not None else None)):
+        masks = (None, None) if ok is None else (ok[rows], ~ok[rows])
+        for key, mask in zip(("q_healthy", "q_fallen"), masks, strict=True):
             out[key].append(float(q[torch.as_tensor(mask)].mean()) if mask is not None and mask.any() else None)
     return {"transitions": len(obs), **out}
 
