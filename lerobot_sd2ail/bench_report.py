@@ -1,7 +1,8 @@
-"""The bench's outputs: results.json (every evaluation and analysis metric of every run), table.md, PNG plots."""
+"""The bench's outputs: results.json (every evaluation and logged metric of every run), table.md, PNG plots."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -37,6 +38,15 @@ def _aligned(series: Sequence[list[dict]], x: str, y: str) -> tuple[list[int], n
     return common, np.array([[next(p[y] for p in s if p[x] == c) for c in common] for s in series])
 
 
+def _numbers(values: dict[str, str]) -> dict[str, float]:
+    """The logged `key=value` pairs whose value is a number, as floats."""
+    numbers = {}
+    for key, value in values.items():
+        with contextlib.suppress(ValueError):
+            numbers[key] = float(value)
+    return numbers
+
+
 def _reported(runs: list[dict]) -> list[dict]:
     """The seeds a row reports: the finished ones, or all of them (an interim view) while none has finished.
 
@@ -48,8 +58,8 @@ def parse_log(text: str) -> tuple[list[dict], list[dict]]:
     """(evaluations, analysis metrics) in a lerobot-train log; a step seen again (after a resume) keeps its last value.
 
     Evaluations: {"step", "return" (lerobot's avg_sum_reward), "n_episodes", "episode_returns"} from lerobot-train's
-    "Eval policy at step N" / "Suite ... aggregated" lines; metrics: {"env_steps", *ANALYSIS_KEYS present} from the
-    policy's `sd2ail k=v` lines.
+    "Eval policy at step N" / "Suite ... aggregated" lines; metrics: {"env_steps", every numeric key} of the
+    policy's `sd2ail k=v` lines (the analysis keys, the losses, alpha, eta, ...).
     """
     evals: dict[int, dict] = {}
     metrics: dict[int, dict] = {}
@@ -65,10 +75,9 @@ def parse_log(text: str) -> tuple[list[dict], list[dict]]:
             step = None
         elif m := _METRICS.search(line):
             values = dict(pair.split("=", 1) for pair in m.group(1).split())
-            found = {k: float(values[k]) for k in ANALYSIS_KEYS if k in values}
-            if found and "env_steps" in values:
-                env_steps = int(float(values["env_steps"]))
-                metrics[env_steps] = {"env_steps": env_steps, **found}
+            if "env_steps" in values:
+                env_steps = int(float(values.pop("env_steps")))
+                metrics[env_steps] = {"env_steps": env_steps, **_numbers(values)}
     return [evals[s] for s in sorted(evals)], [metrics[s] for s in sorted(metrics)]
 
 

@@ -160,6 +160,8 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
     repo_id = policy.config.pseudo_export_repo_id or f"local/{policy.config.env_task}-pseudo-experts"
     provenance = {"generated_by": f"the pseudo-expert buffer of an SD2AIL run at lerobot-train step {summary['step']}",
                   "source": source, "step": summary["step"], "tau": summary.get("tau"),
+                  "start": "N(0, I)" if policy.config.synthesis_start == "noise"
+                  else "the run's real expert frames noised to step T",
                   "tau_source": "each update admitted D > mean D of its real-expert batch; this is the mean D of all "
                                 "real experts with the final weights"}
     synthetic.write_pseudo_expert_dataset(data, repo_id, root, policy.config.env_task, policy.config.env_task_kwargs,

@@ -196,6 +196,7 @@ def test_pseudo_experts_exported_at_checkpoints_and_pushed(pushed, hub):
     assert 50 <= data.generated_at_step.min() <= data.generated_at_step.max() <= 80  # updates start at step 50
     card = (final / "README.md").read_text()
     assert "not time series" in card and "{{" not in card and f"| Frames | {len(data)} in 1 storage chunk |" in card
+    assert "| Reverse chains start from | N(0, I) |" in card
 
 
 @pytest.mark.slow

@@ -131,6 +131,8 @@ def test_synthesize_starts_where_the_checkpoint_was_trained_to_start(hopper_demo
     assert near < 0.5 * far, (near, far)
     recorded = json.loads((tmp_path / "experts" / "meta" / "sd2ail.json").read_text())
     assert recorded["start"] == f"{len(x_e)} expert frames of {hopper_demos} (episodes [1]) noised to step T"
+    for name, start in (("experts", recorded["start"]), ("noise", "N(0, I)")):  # the card names the start too
+        assert f"| Reverse chains start from | {start} |" in (tmp_path / name / "README.md").read_text()
 
 
 def test_a_seed_dataset_with_actions_out_of_bounds_is_refused(hopper_demos, tmp_path):
