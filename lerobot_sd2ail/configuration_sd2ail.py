@@ -40,7 +40,7 @@ INTERVALS = {
     "critic_lr": "(0, inf)", "temperature_lr": "[0, inf)", "discount": "[0, 1]", "polyak_tau": "(0, 1]",
     "init_temperature": "(0, inf)", "target_entropy_scale": "(-inf, inf)", "log_std_min": "(-inf, inf)",
     "log_std_max": "(-inf, inf)", "actor_mean_reg": "[0, inf)", "actor_log_std_reg": "[0, inf)",
-    "bc_weight": "[0, inf)",
+    "bc_weight": "[0, inf)", "obs_clip": "[0, inf)",
 }
 BETAS = ("disc_betas", "sac_betas")  # Adam's (beta1, beta2), each in [0, 1)
 WIDTHS = ("actor_hidden_dims", "critic_hidden_dims")
@@ -140,6 +140,7 @@ class SD2AILConfig(PreTrainedConfig):
     action_high: list[float] | None = None
     obs_std_floor: float = 1e-2  # lower bound on the expert std used to normalise observations
     normalize_observations: bool = True  # False: identity normaliser (obs_mean 0, obs_std 1); expert script uses it
+    obs_clip: float = 0.0  # > 0: clip each normalised observation dim to [-obs_clip, obs_clip] (deviation); 0: off
 
     # --- diffusion model over x = (s, a) (paper Sec. 3; reference MLP noise predictor) ---
     diffusion_steps: int = 10  # T

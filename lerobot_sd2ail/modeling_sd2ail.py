@@ -137,7 +137,10 @@ class SD2AILPolicy(PreTrainedPolicy):
 
     # ---------------------------------------------------------------- inference
     def normalize_obs(self, obs: Tensor) -> Tensor:
-        return (obs - self.obs_mean) / self.obs_std
+        """(obs - mean) / std with the expert statistics, clipped to +-obs_clip where that is > 0."""
+        obs = (obs - self.obs_mean) / self.obs_std
+        clip = self.config.obs_clip
+        return obs.clamp(-clip, clip) if clip > 0 else obs
 
     def to_env_action(self, action: Tensor) -> Tensor:
         """[-1, 1] -> the env's action bounds."""

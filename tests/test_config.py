@@ -41,6 +41,7 @@ REFUSED = [
     ({"bc_weight": -1.0}, "bc_weight " + NUM.format("[0, inf)", -1.0)),
     ({"bc_loss": "l1"}, "bc_loss must be one of ('nll', 'mse'), got 'l1'"),
     ({"obs_std_floor": 0.0}, "obs_std_floor " + NUM.format("(0, inf)", 0.0)),
+    ({"obs_clip": -1.0}, "obs_clip " + NUM.format("[0, inf)", -1.0)),
     ({"beta_start": 0.0}, "beta_start " + NUM.format("(0, 1)", 0.0)),
     ({"beta_end": 1.0}, "beta_end " + NUM.format("(0, 1)", 1.0)),
     ({"beta_start": 0.05, "beta_end": 0.02}, "need 0 < beta_start < beta_end < 1, got 0.05, 0.02"),

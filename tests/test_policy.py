@@ -6,6 +6,7 @@ import torch
 from conftest import DEMO_REPO_ID
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
+from lerobot.utils.constants import OBS_STATE
 from safetensors.torch import load_file, save_file
 
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
@@ -195,6 +196,19 @@ def test_raw_observations_when_normalisation_is_off(hopper_demos):
     assert torch.equal(policy.obs_mean, torch.zeros(11)) and torch.equal(policy.obs_std, torch.ones(11))
     obs = torch.randn(5, 11) * 3
     assert torch.equal(policy.normalize_obs(obs), obs)
+
+
+def test_obs_clip_bounds_every_normalised_dim_for_the_actor_and_the_discriminator(hopper_demos):
+    policy = make(hopper_demos, obs_clip=3.0)
+    policy.forward({})
+    obs = policy.obs_mean + policy.obs_std * torch.tensor([[-50.0, 2.0, 10.0, *[0.5] * 8]])  # z = -50, 2, 10, ...
+    expected = torch.tensor([[-3.0, 2.0, 3.0, *[0.5] * 8]])
+    assert torch.allclose(policy.normalize_obs(obs), expected, atol=1e-4)
+    action = torch.zeros(1, 3)
+    assert torch.allclose(policy.model_input(obs, policy.to_env_action(action))[:, :11], expected, atol=1e-4)
+    with torch.no_grad():  # the actor acts on the clipped observation
+        by_hand = policy.to_env_action(policy.sac.actor.deterministic(expected))
+        assert torch.allclose(policy.select_action({OBS_STATE: obs}), by_hand, atol=1e-5)
 
 
 def test_model_input_is_normalised_observations_and_unit_actions(hopper_demos):
