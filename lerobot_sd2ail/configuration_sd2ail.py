@@ -23,6 +23,7 @@ INFERENCE_PRECISIONS = ("auto", "bfloat16", "float32")
 DISCRIMINATOR_TYPES = ("diffusion", "mlp")
 SYNTHESIS_STARTS = ("noise", "experts")
 BC_LOSSES = ("nll", "mse")
+REWARD_FORMS = ("softplus", "logit")  # r = -log(1 - D) (paper); r = log D - log(1 - D) (AIRL's form)
 COMPILE_MIN_UPDATES = 20_000  # compile_model=None compiles runs of at least this many updates
 
 # every numeric option and its range; None: the option may be unset
@@ -155,6 +156,7 @@ class SD2AILConfig(PreTrainedConfig):
     gradient_penalty_weight: float = 0.0  # lambda_GP (reference: 0 Hopper, 1e-3 Walker2d, 0.1 HalfCheetah/Ant)
     reward_eps: float = 1e-6  # D clamped into [eps, 1 - eps] so r = -log(1 - D) stays finite
     reward_scale: float = 2.0  # SAC reward scale applied to the surrogate reward (reference)
+    reward_form: str = "softplus"  # "softplus": r = -log(1 - D) (paper); "logit": r = log D - log(1 - D) (deviation)
 
     # --- pseudo-expert synthesis (paper Sec. 3.2) ---
     num_generated_per_update: int = 256  # reverse-diffused samples per update, kept only if D > tau
@@ -235,6 +237,8 @@ class SD2AILConfig(PreTrainedConfig):
             raise ConfigError(f"synthesis_start must be one of {SYNTHESIS_STARTS}, got '{self.synthesis_start}'")
         if self.bc_loss not in BC_LOSSES:
             raise ConfigError(f"bc_loss must be one of {BC_LOSSES}, got '{self.bc_loss}'")
+        if self.reward_form not in REWARD_FORMS:
+            raise ConfigError(f"reward_form must be one of {REWARD_FORMS}, got '{self.reward_form}'")
         if self.fallen_tail_steps is not None and (self.fallen_tail_steps < 0 or not self.ignore_terminations):
             raise ConfigError(f"fallen_tail_steps must be >= 0 and needs ignore_terminations=true, got "
                               f"{self.fallen_tail_steps}")

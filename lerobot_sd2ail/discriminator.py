@@ -80,9 +80,13 @@ def gradient_penalty(disc: nn.Module, x_expert: Tensor, x_agent: Tensor) -> Tens
     return (grad.norm(dim=-1) - 1.0).pow(2).mean()
 
 
-def surrogate_reward(d: Tensor, eps: float) -> Tensor:
-    """R(s,a) = -log(1 - D(s,a)), with D clamped into [eps, 1 - eps] so it stays finite."""
-    return -torch.log1p(-d.clamp(eps, 1.0 - eps))
+def surrogate_reward(d: Tensor, eps: float, form: str = "softplus") -> Tensor:
+    """R(s,a) = -log(1 - D(s,a)) ("softplus" of D's logit, the paper's), or log D - log(1 - D) ("logit", AIRL's
+    form: negative where D < 1/2); D clamped into [eps, 1 - eps] so it stays finite."""
+    d = d.clamp(eps, 1.0 - eps)
+    if form == "logit":
+        return torch.log(d) - torch.log1p(-d)
+    return -torch.log1p(-d)
 
 
 def make_discriminator(kind: str, obs_dim: int, action_dim: int, **kwargs) -> nn.Module:

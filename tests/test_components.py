@@ -74,6 +74,15 @@ def test_reward_is_finite_at_the_extremes():
     assert (r.diff() >= 0).all()
 
 
+def test_logit_reward_is_log_d_over_one_minus_d():
+    d = torch.tensor([1e-12, 0.1, 0.5, 0.9, 1.0])
+    r = surrogate_reward(d, eps=1e-6, form="logit")
+    assert r[2] == pytest.approx(0.0, abs=1e-7) and r[3] == pytest.approx(math.log(9.0), rel=1e-6)
+    assert r[1] == pytest.approx(-math.log(9.0), rel=1e-6) and torch.isfinite(r).all() and (r.diff() > 0).all()
+    softplus = surrogate_reward(d, eps=1e-6)
+    assert torch.allclose(r - softplus, torch.log(d.clamp(1e-6, 1 - 1e-6)), atol=1e-6)  # logit = softplus + log D
+
+
 def test_sum_tree_against_naive():
     gen = torch.Generator().manual_seed(0)
     tree, naive = SumTree(37), torch.zeros(37, dtype=torch.float64)

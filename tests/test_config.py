@@ -40,6 +40,7 @@ REFUSED = [
     ({"bc_anneal_steps": 0}, "bc_anneal_steps " + INT.format(1, 0)),
     ({"bc_weight": -1.0}, "bc_weight " + NUM.format("[0, inf)", -1.0)),
     ({"bc_loss": "l1"}, "bc_loss must be one of ('nll', 'mse'), got 'l1'"),
+    ({"reward_form": "airl"}, "reward_form must be one of ('softplus', 'logit'), got 'airl'"),
     ({"obs_std_floor": 0.0}, "obs_std_floor " + NUM.format("(0, inf)", 0.0)),
     ({"obs_clip": -1.0}, "obs_clip " + NUM.format("[0, inf)", -1.0)),
     ({"beta_start": 0.0}, "beta_start " + NUM.format("(0, 1)", 0.0)),

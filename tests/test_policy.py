@@ -78,6 +78,30 @@ def check_critic_loss_by_hand(sac, entropy_backup: bool) -> torch.Tensor:
     return obs
 
 
+@pytest.mark.parametrize("form", ["softplus", "logit"])
+def test_the_critic_learns_from_the_reward_form_of_the_agent_batch_d(hopper_demos, form):
+    """The reward handed to the critic loss is reward_scale * r(D) of the D the update computed for its agent batch."""
+    policy = make(hopper_demos, reward_form=form, reward_scale=1.5)
+    train_steps(policy, 20)  # through the warm-up
+    seen: dict[str, torch.Tensor] = {}
+    confidence, critic_loss = policy.discriminator.confidence, policy.sac.critic_loss
+
+    def spy_confidence(x, *args, **kwargs):
+        seen.setdefault("d", confidence(x, *args, **kwargs))
+        return seen["d"]
+
+    def spy_critic_loss(obs, action, reward, *args):
+        seen["reward"] = reward
+        return critic_loss(obs, action, reward, *args)
+
+    policy.discriminator.confidence, policy.sac.critic_loss = spy_confidence, spy_critic_loss
+    policy.forward({})
+    d = seen["d"].clamp(1e-6, 1 - 1e-6)
+    by_hand = -torch.log(1 - d) if form == "softplus" else torch.log(d / (1 - d))
+    assert torch.allclose(seen["reward"], 1.5 * by_hand, atol=1e-5)
+    assert (seen["reward"] < 0).any() == (form == "logit" and bool((d < 0.5).any()))
+
+
 def test_layer_norm_critic_by_hand():
     from lerobot_sd2ail.sac import TwinCritic
 
