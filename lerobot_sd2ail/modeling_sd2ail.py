@@ -234,7 +234,7 @@ class SD2AILPolicy(PreTrainedPolicy):
         else:
             with torch.no_grad():
                 d_agent = self.discriminator.confidence(x_agent)
-                reward = cfg.reward_scale * surrogate_reward(d_agent, cfg.reward_eps, cfg.reward_form)  # -log(1 - D)
+                reward = cfg.reward_scale * surrogate_reward(d_agent, cfg.reward_eps, cfg.reward_form)  # R(D)
             metrics["reward_mean"] = reward.mean()
         loss_q = self.sac.critic_loss(obs, action, reward, next_obs, agent["terminated"])
         loss_pi, loss_alpha, log_pi = self.sac.actor_and_temperature_loss(obs)

@@ -87,11 +87,11 @@ def test_the_critic_learns_from_the_reward_form_of_the_agent_batch_d(hopper_demo
     confidence, critic_loss = policy.discriminator.confidence, policy.sac.critic_loss
 
     def spy_confidence(x, *args, **kwargs):
-        seen.setdefault("d", confidence(x, *args, **kwargs))
-        return seen["d"]
+        seen["last_d"] = confidence(x, *args, **kwargs)
+        return seen["last_d"]
 
     def spy_critic_loss(obs, action, reward, *args):
-        seen["reward"] = reward
+        seen["reward"], seen["d"] = reward, seen["last_d"]  # the D computed last before the critic loss
         return critic_loss(obs, action, reward, *args)
 
     policy.discriminator.confidence, policy.sac.critic_loss = spy_confidence, spy_critic_loss
