@@ -53,13 +53,31 @@ def checkpoint_dir(train_dir: Path, step: int) -> Path:
     return found[0] / "pretrained_model"
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", required=True, help="Gymnasium id, e.g. Ant-v5")
-    p.add_argument("--name", required=True, help="short name: data/experts/<name>, data/<name>_expert")
-    p.add_argument("--train-dir", type=Path, required=True, help="benchmarks/train_expert.sh output directory")
+def candidate_arguments(description: str | None, name_help: str, record: str) -> argparse.ArgumentParser:
+    """The parser of a bundling script: the task, the bundle's name and the candidate checkpoints of one run."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, help="Gymnasium id, e.g. Hopper-v5")
+    p.add_argument("--name", required=True, help=f"short name: {name_help}")
+    p.add_argument("--train-dir", type=Path, required=True, help="the lerobot-train output directory of the run")
     p.add_argument("--steps", type=int, nargs="+", required=True, help="candidate checkpoint steps")
-    p.add_argument("--selection", required=True, help="why these candidates (stored in expert.json)")
+    p.add_argument("--selection", required=True, help=f"why these candidates (stored in {record})")
+    return p
+
+
+def copy_checkpoint(source: Path, out: Path) -> None:
+    """The checkpoint's files into a new folder `out`, without train_config.json (it holds the run's machine paths)
+    and with config.json's pretrained_path cleared."""
+    out.mkdir(parents=True)
+    for f in source.iterdir():
+        if f.name != "train_config.json":
+            shutil.copy2(f, out / f.name)
+    config = json.loads((out / "config.json").read_text())
+    config["pretrained_path"] = None
+    (out / "config.json").write_text(json.dumps(config, indent=4) + "\n")
+
+
+def main() -> None:
+    p = candidate_arguments(__doc__, "data/experts/<name>, data/<name>_expert", "expert.json")
     p.add_argument("--training-note", default="", help="how training went, e.g. 'stopped and resumed by SIGTERM'")
     p.add_argument("--data", type=Path, default=DATA, help="output folder (default: the repository's data/)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES)
@@ -80,13 +98,7 @@ def main() -> None:
     train_cfg = json.loads((ckpt / "train_config.json").read_text())
 
     expert_dir = data / "experts" / args.name
-    expert_dir.mkdir(parents=True)
-    for f in ckpt.iterdir():
-        if f.name != "train_config.json":
-            shutil.copy2(f, expert_dir / f.name)
-    config = json.loads((expert_dir / "config.json").read_text())
-    config["pretrained_path"] = None
-    (expert_dir / "config.json").write_text(json.dumps(config, indent=4) + "\n")
+    copy_checkpoint(ckpt, expert_dir)
 
     rel_expert, dataset = f"{data.name}/experts/{args.name}", f"{data.name}/{args.name}_expert"
     note = f", {args.training_note}" if args.training_note else ""

@@ -186,10 +186,15 @@ def _evaluation_text(policy: TrainedPolicy) -> str:
 
 
 def render_model_card(policy: TrainedPolicy, dataset_repo_id: str | None, license: str | None,
-                      tags: list[str] | None) -> ModelCard:
-    """The model card of hub_cards/model_card.md with the run's real values (lerobot's generate_model_card hook)."""
+                      tags: list[str] | None, *, summary: dict[str, Any] | None = None, evaluation: str | None = None,
+                      repo_id: str | None = None) -> ModelCard:
+    """The model card of hub_cards/model_card.md with the run's real values (lerobot's generate_model_card hook).
+
+    For a checkpoint loaded back, `summary` (its sd2ail_summary.json), `evaluation` (text of an evaluation made
+    after training) and `repo_id` (where it is used from) stand in for the live run's."""
     cfg = policy.config
-    summary = checkpoint_summary(policy)
+    summary = summary or checkpoint_summary(policy)
+    repo_id = repo_id or cfg.repo_id
     expert, ctx = summary.get("expert"), policy.train_context
     steps = "unknown (not saved by lerobot-train)"
     if "step" in summary:
@@ -208,12 +213,12 @@ def render_model_card(policy: TrainedPolicy, dataset_repo_id: str | None, licens
     )
     template = files("lerobot_sd2ail").joinpath("hub_cards", "model_card.md").read_text(encoding="utf-8")
     return ModelCard.from_template(
-        card_data, template_str=template, repo_id=cfg.repo_id, task=cfg.env_task, variant=cfg.variant,
+        card_data, template_str=template, repo_id=repo_id, task=cfg.env_task, variant=cfg.variant,
         task_kwargs=f" with `{cfg.env_task_kwargs}`" if cfg.env_task_kwargs else "",
         dataset_repo_id=dataset_repo_id,
         expert=(f"{expert['trajectories']} trajector{'y' if expert['trajectories'] == 1 else 'ies'} "
                 f"({expert['frames']} frames; episodes {expert['episodes'] or 'all'})") if expert else "unknown",
-        steps=steps, pseudo=pseudo, evaluation=_evaluation_text(policy),
+        steps=steps, pseudo=pseudo, evaluation=evaluation or _evaluation_text(policy),
         tau=f"{summary['tau']:.6g} over {summary['tau_frames']} frames" if "tau" in summary else "not used",
         switches=[(name, str(value).lower() if isinstance(value, bool) else value)
                   for name, value in summary["switches"].items()],

@@ -295,13 +295,13 @@ def test_analysis_metrics_over_training(bench: dict):
 @pytest.mark.slow
 def test_eta_anneals_over_the_lerobot_train_steps(bench: dict):
     """Without --policy.eta_anneal_steps, eta goes from 0.4 to 1.0 over --steps=200 (one update per env step)."""
+    runs = json.loads((bench["out"] / "results.json").read_text())["runs"]
     for variant in VARIANTS:
         log = (run_dir(bench["out"], variant) / "train.log").read_text()
         lines = [dict(kv.split("=", 1) for kv in m.split()) for m in re.findall(r" sd2ail ((?:\w+=\S+ ?)+)", log)]
         seen = [(int(m["env_steps"]), float(m["eta"])) for m in lines if "eta" in m]
         assert len(seen) >= 3, variant
-        analysis = json.loads((bench["out"] / "results.json").read_text())["runs"]
-        kept = next(r["analysis"] for r in analysis if r["variant"] == variant)  # results.json keeps every metric
+        kept = next(r["analysis"] for r in runs if r["variant"] == variant)  # results.json keeps every metric
         last = sorted(dict(seen).items())  # a step logged again after the resume keeps its last value
         assert [(m["env_steps"], m["eta"]) for m in kept if "eta" in m] == [(s, pytest.approx(e)) for s, e in last]
         for env_steps, eta in seen:  # update k runs at env step 50 + k (50 warm-up steps)

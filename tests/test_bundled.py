@@ -1,15 +1,23 @@
-"""The bundled expert checkpoints and their recorded demonstrations (`data/`) load back and agree with each other."""
+"""The bundled checkpoints (`data/`) load back: the experts agree with their recorded demonstrations, the SD2AIL
+checkpoint hops, evaluates as recorded and synthesises pseudo-experts."""
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import OBS_STATE
 
 from lerobot_sd2ail.datasets import read_sd2ail_metadata, validate_expert_dataset
 from lerobot_sd2ail.envs import make_task_env
+from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 from lerobot_sd2ail.recording import load_policy
+from lerobot_sd2ail.synthetic import read_pseudo_expert_dataset
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 BUNDLED = [  # (task, expert checkpoint, demonstrations, target return)
@@ -60,3 +68,56 @@ def test_bundled_demos_replay_from_the_bundled_expert(task: str, expert: str, de
     for state, action in zip(states, actions, strict=True):
         np.testing.assert_allclose(obs.astype(np.float32), state, rtol=0, atol=ATOL)
         obs, *_ = env.step(action)
+
+
+SD2AIL_BUNDLE = DATA / "sd2ail" / "hopper"
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+
+
+def test_bundled_sd2ail_checkpoint_hops_from_pretrained():
+    """data/sd2ail/hopper loads with from_pretrained and, acting deterministically from reset(seed=1000), keeps the
+    Hopper healthy for 300 steps at more than twice the healthy bonus a step (standing still earns about 1)."""
+    bundle = json.loads((SD2AIL_BUNDLE / "bundle.json").read_text())
+    assert bundle["task"] == "Hopper-v5" and bundle["variant"] == "SD2AIL"
+    policy = SD2AILPolicy.from_pretrained(SD2AIL_BUNDLE)
+    policy.eval()
+    env = make_task_env("Hopper-v5")
+    obs, _ = env.reset(seed=1000)
+    total = 0.0
+    for step in range(300):
+        with torch.no_grad():
+            action = policy.select_action({OBS_STATE: torch.as_tensor(obs, dtype=torch.float32)[None]})
+        obs, reward, terminated, truncated, _ = env.step(action[0].numpy())
+        total += float(reward)
+        assert not (terminated or truncated), f"fell at step {step}"
+    assert total > 600.0
+
+
+@pytest.mark.slow
+def test_bundled_sd2ail_evaluation_and_synthesis(tmp_path: Path):
+    """bundle.json's lerobot-eval command, run again, gives a mean return within 10 % of the recorded one (other CPUs
+    round differently, and a Hopper's contacts amplify that); `lerobot-sd2ail synthesize` from the bundle writes a
+    pseudo-expert dataset whose every confidence beats the checkpoint's tau."""
+    bundle = json.loads((SD2AIL_BUNDLE / "bundle.json").read_text())
+    recorded = bundle["eval"]
+    assert recorded["mean"] == pytest.approx(np.mean(recorded["returns"])) and len(recorded["returns"]) == 10
+    repo = DATA.parent
+    rerun = subprocess.run([str(BIN / recorded["command"].split()[0]), *recorded["command"].split()[1:],
+                            f"--output_dir={tmp_path / 'eval'}"], cwd=repo, env=ENV, capture_output=True, text=True,
+                           timeout=900)
+    assert rerun.returncode == 0, rerun.stderr[-4000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    returns = [r for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
+    assert np.mean(returns) == pytest.approx(recorded["mean"], rel=0.1)
+
+    tau = json.loads((SD2AIL_BUNDLE / "sd2ail_summary.json").read_text())["tau"]
+    root = tmp_path / "pseudo"
+    out = subprocess.run([str(BIN / "lerobot-sd2ail"), "synthesize", f"--policy.path={SD2AIL_BUNDLE}",
+                          "--num-samples", "64", "--expert-dataset", str(DATA / "hopper_expert"),
+                          "--expert-episodes", "0", "--repo-id", "local/bundled_pseudo", "--root", str(root)],
+                         env=ENV, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-4000:]
+    data = read_pseudo_expert_dataset(root, "Hopper-v5")
+    assert len(data) == 64 and bool((data.confidence > tau).all())
+    assert read_sd2ail_metadata(root)["tau"] == pytest.approx(tau)

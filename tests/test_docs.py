@@ -113,6 +113,7 @@ def parse_script(script: Path, args: list[str], monkeypatch) -> argparse.Namespa
 
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_only)
     monkeypatch.setattr(sys, "argv", [str(script), *args])
+    monkeypatch.syspath_prepend(str(script.parent))  # as `python <script>` does: its folder's modules import
     with pytest.raises(Parsed) as parsed:
         runpy.run_path(str(script), run_name="__main__")
     return parsed.value.args[0]

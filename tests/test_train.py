@@ -27,6 +27,7 @@ from lerobot_sd2ail.synthetic import PseudoExperts, write_pseudo_expert_dataset
 BIN = Path(sys.executable).parent
 PROBE = Path(__file__).parent.parent / "benchmarks" / "probe_discriminator.py"
 BUNDLE = Path(__file__).parent.parent / "benchmarks" / "bundle_expert.py"
+BUNDLE_SD2AIL = Path(__file__).parent.parent / "benchmarks" / "bundle_sd2ail.py"
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
 TINY = [
     "--policy.type=sd2ail", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.warmup_steps=50",
@@ -208,6 +209,42 @@ def test_bundle_expert_keeps_the_best_candidate_and_records_its_demos(trained: P
     again = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode != 0 and "already exists" in again.stderr
     assert (expert / "expert.json").read_text() == json.dumps(meta, indent=2) + "\n"  # nothing overwritten
+
+
+@pytest.mark.slow
+def test_bundle_sd2ail_keeps_the_best_candidate_with_its_card(trained: Path, tmp_path: Path):
+    """bundle_sd2ail.py keeps the best candidate by eval mean, byte for byte with its run summary, and writes a card
+    that carries the run's counters, tau and the kept evaluation; a second bundle of the same name is refused."""
+    env = {**ENV, "PATH": f"{BIN}{os.pathsep}{ENV['PATH']}"}
+    data = tmp_path / "data"
+    bundle = [sys.executable, str(BUNDLE_SD2AIL), "--task", "Hopper-v5", "--name", "tiny", "--train-dir", str(trained),
+              "--steps", "100", "200", "--selection", "test", "--command", "lerobot-train ...", "--data", str(data),
+              "--eval-episodes", "2", "--dataset-repo-id", DEMO_REPO_ID]
+    out = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
+    kept = data / "sd2ail" / "tiny"
+    meta = json.loads((kept / "bundle.json").read_text())
+    (rejected,) = meta["rejected"]
+    assert {meta["checkpoint_step"], rejected["checkpoint_step"]} == {100, 200}
+    assert meta["eval"]["mean"] >= rejected["eval_mean"] and len(meta["eval"]["returns"]) == 2
+    assert meta["eval"]["mean"] == pytest.approx(np.mean(meta["eval"]["returns"]))
+    (source,) = [d / "pretrained_model" for d in (trained / "checkpoints").iterdir()
+                 if d.name.isdigit() and int(d.name) == meta["checkpoint_step"]]
+    assert {f.name for f in kept.iterdir()} == {f.name for f in source.iterdir()} - {"train_config.json"} | {
+        "bundle.json", "README.md"}
+    for name in ("model.safetensors", "sd2ail_summary.json"):
+        assert (kept / name).read_bytes() == (source / name).read_bytes(), name
+    SD2AILPolicy.from_pretrained(kept)
+    run = json.loads((kept / "sd2ail_summary.json").read_text())
+    card = (kept / "README.md").read_text()
+    assert f"{run['step']} lerobot-train steps: {run['env_steps']} env steps" in card
+    assert f"{run['tau']:.6g} over {run['tau_frames']} frames" in card
+    assert f"**{meta['eval']['mean']:.2f}**" in card and meta["eval"]["command"] in card
+    assert 'SD2AILPolicy.from_pretrained("data/sd2ail/tiny")' in card and DEMO_REPO_ID in card
+
+    again = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode != 0 and "already exists" in again.stderr
+    assert (kept / "bundle.json").read_text() == json.dumps(meta, indent=2) + "\n"  # nothing overwritten
 
 
 def hopper_is_healthy(observations: np.ndarray) -> list[bool]:
