@@ -143,7 +143,8 @@ def parse_lerobot(program: str, args: list[str], monkeypatch) -> object:
 
 README = [c for c in COMMANDS if c.source.startswith("README.md")]
 QUICK = next(c for c in README if c.program == "lerobot-train" and "--output_dir=outputs/quick" in c.argv)
-SYNTHESIZE = next(c for c in README if c.argv[:2] == ("lerobot-sd2ail", "synthesize"))
+SYNTHESIZE = next(c for c in README if c.argv[:2] == ("lerobot-sd2ail", "synthesize")  # from the QUICK run
+                  and any(a.startswith("--policy.path=outputs/quick/") for a in c.argv))
 WRITTEN_BY = {QUICK: "checkpoints/last/pretrained_model/model.safetensors", SYNTHESIZE: "meta/info.json"}
 
 
