@@ -2,9 +2,9 @@
 
 Each candidate (a checkpoint step of one ``lerobot-train`` run, e.g. a ``lerobot-sd2ail bench`` run's ``train/``
 folder) gets the expert bundling's 10-episode ``lerobot-eval`` (seed 1000). The one with the highest mean return is
-copied (``train_config.json`` left out), with ``sd2ail_summary.json`` kept as the
-run wrote it, a model card (``README.md``, from ``hub_cards/model_card.md``) and ``bundle.json`` (how it was trained,
-chosen and evaluated).
+copied (``train_config.json`` left out), with ``sd2ail_summary.json`` kept as the run wrote it, a model card
+(``README.md``, from ``hub_cards/model_card.md``) and ``bundle.json`` (how it was trained, chosen and evaluated, and
+on which CPU and date).
 
 usage: python benchmarks/bundle_sd2ail.py --task Hopper-v5 --name hopper --train-dir <run>/train \
            --steps 140000 150000 --selection "why these candidates" --command "the command that trained the run"
@@ -13,6 +13,7 @@ usage: python benchmarks/bundle_sd2ail.py --task Hopper-v5 --name hopper --train
 from __future__ import annotations
 
 import json
+from datetime import date
 from pathlib import Path
 
 from bundle_expert import (
@@ -28,15 +29,16 @@ from bundle_expert import (
 )
 
 from lerobot_sd2ail import SD2AILPolicy
+from lerobot_sd2ail.bench import machine
 from lerobot_sd2ail.hub import read_summary, render_model_card
 
 
-def evaluation_text(returns: list[float], command: str) -> str:
-    """The card's evaluation paragraph."""
+def evaluation_text(returns: list[float], command: str, cpu: str, day: str) -> str:
+    """The card's evaluation paragraph (the CPU and date: other kernels change the last digits of a rollout)."""
     stats = summary(returns)
     return (f"Average return **{stats['mean']:.2f}** (std {stats['std']:.2f}) over {len(returns)} episodes "
             f"(per episode: {', '.join(f'{r:.1f}' for r in returns)}), deterministic tanh(mean) actions, episode i "
-            f"reset with seed {EVAL_SEED} + i:\n\n```bash\n{command}\n```")
+            f"reset with seed {EVAL_SEED} + i; {cpu}, {day}:\n\n```bash\n{command}\n```")
 
 
 def main() -> None:
@@ -63,8 +65,9 @@ def main() -> None:
     rel = f"{data.name}/sd2ail/{args.name}"
     eval_command = " ".join(["lerobot-eval", *eval_args(rel, args.task, args.eval_episodes)])
     policy = SD2AILPolicy.from_pretrained(str(out))
+    host, day = machine(), date.today().isoformat()
     card = render_model_card(policy, args.dataset_repo_id, None, None, summary=read_summary(out),
-                             evaluation=evaluation_text(returns[best], eval_command), repo_id=rel)
+                             evaluation=evaluation_text(returns[best], eval_command, host["cpu"], day), repo_id=rel)
     (out / "README.md").write_text(str(card) + "\n")
     meta = {
         "task": args.task,
@@ -73,7 +76,7 @@ def main() -> None:
         "checkpoint_step": best,
         "selection": args.selection,
         "eval": {"command": eval_command, "episodes": args.eval_episodes, "returns": returns[best],
-                 **summary(returns[best])},
+                 **summary(returns[best]), "machine": host, "date": day},
         "rejected": [{"checkpoint_step": s, **{f"eval_{k}": v for k, v in summary(r).items()}}
                      for s, r in returns.items() if s != best],
     }

@@ -217,7 +217,7 @@ def plot_group(out: Path, task: str, n: int, runs: list[dict], expert_return: fl
             _band(ax, steps, curves, label, marker="o", markersize=3)
     ax.axhline(expert_return, color="black", linestyle="--", label=f"expert ({expert_return:.1f})")
     ax.set(title=title, xlabel="lerobot-train step (= env step; BC: gradient step)", ylabel="evaluation return")
-    ax.legend(fontsize=8)
+    _legend(ax, 8)
     paths = [out / f"curves_{task}_traj{n}.png"]
     fig.tight_layout()
     fig.savefig(paths[0], dpi=120)
@@ -240,7 +240,7 @@ def plot_group(out: Path, task: str, n: int, runs: list[dict], expert_return: fl
     ax_fd.set(title=f"{title}: FD to real experts", xlabel="env step", ylabel="Fréchet distance")
     ax_corr.set(title="surrogate vs env reward", xlabel="env step", ylabel="Pearson correlation")
     for ax in (ax_fd, ax_corr):
-        ax.legend(fontsize=7)
+        _legend(ax, 7)
     paths.append(out / f"analysis_{task}_traj{n}.png")
     fig.tight_layout()
     fig.savefig(paths[1], dpi=120)
@@ -265,7 +265,7 @@ def plot_discriminator(out: Path, title: str, task: str, n: int, by_label: dict[
     ax_d.set(title=f"{title}: discriminator D", xlabel="env step", ylabel="training-time D", ylim=(0, 1))
     ax_rate.set(title="pseudo-expert admission (D > τ)", xlabel="env step", ylabel="share of candidates")
     for ax in (ax_d, ax_rate):
-        ax.legend(fontsize=7)
+        _legend(ax, 7)
     path = out / f"discriminator_{task}_traj{n}.png"
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -295,3 +295,9 @@ def _launches(record: dict) -> list[dict] | None:
     if launches is None:
         return None
     return [{"state": launch["state"], "date": launch["at"][:10], "machine": launch["machine"]} for launch in launches]
+
+
+def _legend(ax, fontsize: int) -> None:
+    """A legend where the axes drew a labelled series (DiffAIL has no admission rate, BC no reward correlation)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=fontsize)

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import functools
+import inspect
 import io
 import sys
+from collections.abc import Iterator
 
 from lerobot_sd2ail.errors import InputError, plugin_error_in_chain
 
@@ -27,7 +30,7 @@ def check_train_args(args: list[str]) -> None:
     argv, usage = sys.argv, io.StringIO()
     sys.argv = ["lerobot-train", *args]  # lerobot's parser reads the process's arguments
     try:
-        with contextlib.redirect_stderr(usage), contextlib.redirect_stdout(io.StringIO()):
+        with sources_read_once(), contextlib.redirect_stderr(usage), contextlib.redirect_stdout(io.StringIO()):
             parse()
     except SystemExit as e:  # argparse: an unknown or malformed argument, told on stderr after the usage text
         lines = usage.getvalue().strip().splitlines()
@@ -51,3 +54,16 @@ def _reason(error: BaseException) -> str:
         seen.add(id(current))
         named = current if isinstance(current, DecodingError) else named
     return str(named).strip().splitlines()[0]
+
+
+@contextlib.contextmanager
+def sources_read_once() -> Iterator[None]:
+    """Within the block, `inspect.getsource` reads each object's source once. lerobot's parser (draccus) looks every
+    field's help text up in the source of its config class, tokenising the whole class again for each of lerobot's
+    ~900 fields: seconds of CPU a parse, which this brings to a fraction of a second. The parse is unchanged."""
+    original = inspect.getsource
+    inspect.getsource = functools.cache(original)
+    try:
+        yield
+    finally:
+        inspect.getsource = original

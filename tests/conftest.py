@@ -20,14 +20,14 @@ atexit.register(shutil.rmtree, HF_HOME, ignore_errors=True)
 os.environ["HF_HOME"] = HF_HOME
 for _name in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE", "HF_DATASETS_CACHE", "HF_LEROBOT_HOME", "HF_TOKEN_PATH"):
     os.environ.pop(_name, None)  # each of these would win over HF_HOME
-_NETGUARD = os.path.join(os.path.dirname(__file__), "netguard")
+_STARTUP = os.path.join(os.path.dirname(__file__), "startup")  # sitecustomize of every process the tests start
 NETGUARD_LOG = tempfile.mkstemp(prefix="sd2ail-netguard-", suffix=".log")[1]
 atexit.register(os.remove, NETGUARD_LOG)
-os.environ["SD2AIL_NETGUARD_LOG"] = NETGUARD_LOG  # every process the tests start guards its sockets (sitecustomize)
+os.environ["SD2AIL_NETGUARD_LOG"] = NETGUARD_LOG  # every process the tests start guards its sockets
 _PATHS = os.environ.get("PYTHONPATH", "").split(os.pathsep)
-os.environ["PYTHONPATH"] = os.pathsep.join([_NETGUARD, *(p for p in _PATHS if p and p != _NETGUARD)])
-sys.path.insert(0, _NETGUARD)
-import sitecustomize as netguard  # noqa: E402  (this process started before PYTHONPATH named it)
+os.environ["PYTHONPATH"] = os.pathsep.join([_STARTUP, *(p for p in _PATHS if p and p != _STARTUP)])
+sys.path.insert(0, _STARTUP)
+import netguard  # noqa: E402  (this process may have started before PYTHONPATH named the folder)
 
 netguard.install()
 

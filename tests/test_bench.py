@@ -149,6 +149,29 @@ def test_train_arguments_lerobot_train_accepts_pass_the_check_and_each_task_vari
     assert not (tmp_path / "out").exists()
 
 
+def test_sources_read_once_leaves_lerobots_help_text_unchanged(monkeypatch):
+    """The parse check reads each config class's source once: the policy config's help (which draccus builds by
+    looking every field up in its class's source) is the same with and without it, and inspect.getsource is
+    restored."""
+    import inspect
+
+    from draccus.argparsing import ArgumentParser
+
+    from lerobot_sd2ail import SD2AILConfig
+    from lerobot_sd2ail.train_args import sources_read_once
+
+    original = getattr(inspect.getsource, "__wrapped__", inspect.getsource)  # xdist workers memoise it at start-up
+    monkeypatch.setattr(inspect, "getsource", original)
+    plain = ArgumentParser(SD2AILConfig).parser.format_help()
+    with sources_read_once():
+        assert inspect.getsource is not original
+        fast = ArgumentParser(SD2AILConfig).parser.format_help()
+        assert inspect.getsource(SD2AILConfig) == original(SD2AILConfig)
+    assert inspect.getsource is original
+    assert fast == plain
+    assert "P(i) = p_i^zeta / sum_k p_k^zeta" in " ".join(fast.split())  # a field's help, read from its source
+
+
 def test_machine_names_the_cpu_and_whether_it_has_native_bf16():
     info = machine()
     assert info | {"torch": Version(info["torch"]).public} == reference_machine()

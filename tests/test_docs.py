@@ -126,6 +126,7 @@ def parse_lerobot(program: str, args: list[str], monkeypatch) -> object:
     from lerobot.configs.train import TrainPipelineConfig
 
     import lerobot_sd2ail  # noqa: F401  (registers sd2ail and mujoco, as the plugin loader does)
+    from lerobot_sd2ail.train_args import sources_read_once
 
     if program == "lerobot-train":
         @parser.wrap()
@@ -138,7 +139,8 @@ def parse_lerobot(program: str, args: list[str], monkeypatch) -> object:
             return cfg
 
     monkeypatch.setattr(sys, "argv", [program, *args])
-    return check()
+    with sources_read_once():  # the same parse, without draccus re-reading a class's source for each field
+        return check()
 
 
 README = [c for c in COMMANDS if c.source.startswith("README.md")]

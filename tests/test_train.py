@@ -240,6 +240,8 @@ def test_bundle_sd2ail_keeps_the_best_candidate_with_its_card(trained: Path, tmp
     assert f"{run['step']} lerobot-train steps: {run['env_steps']} env steps" in card
     assert f"{run['tau']:.6g} over {run['tau_frames']} frames" in card
     assert f"**{meta['eval']['mean']:.2f}**" in card and meta["eval"]["command"] in card
+    assert f"{meta['eval']['machine']['cpu']}, {meta['eval']['date']}" in card  # the evaluation names its CPU and date
+    assert meta["eval"]["machine"]["torch"] == torch.__version__
     assert 'SD2AILPolicy.from_pretrained("data/sd2ail/tiny")' in card and DEMO_REPO_ID in card
 
     again = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=600)

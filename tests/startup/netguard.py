@@ -1,4 +1,4 @@
-"""Test-suite network guard, imported at start-up by every Python process the tests start (PYTHONPATH).
+"""Test-suite network guard, installed at start-up in every Python process the tests start (`sitecustomize`).
 
 Resolving or connecting to anything but the loopback interface raises, and is appended to the file named by
 $SD2AIL_NETGUARD_LOG, so the test that caused it fails even where the caller swallows the error.
@@ -60,7 +60,3 @@ def install() -> None:
     socket.getaddrinfo = _guarded_getaddrinfo
     socket.socket.connect = _guarded_connect
     socket.socket.connect_ex = _guarded_connect_ex
-
-
-if os.environ.get("SD2AIL_NETGUARD_LOG"):
-    install()
