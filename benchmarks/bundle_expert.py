@@ -66,11 +66,11 @@ def candidate_arguments(description: str | None, name_help: str, record: str) ->
 
 def copy_checkpoint(source: Path, out: Path) -> None:
     """The checkpoint's files into a new folder `out`, without train_config.json (it holds the run's machine paths)
-    and with config.json's pretrained_path cleared."""
+    and with config.json's pretrained_path cleared; the copies get the umask's mode, not lerobot's private 0600."""
     out.mkdir(parents=True)
     for f in source.iterdir():
         if f.name != "train_config.json":
-            shutil.copy2(f, out / f.name)
+            shutil.copyfile(f, out / f.name)
     config = json.loads((out / "config.json").read_text())
     config["pretrained_path"] = None
     (out / "config.json").write_text(json.dumps(config, indent=4) + "\n")

@@ -241,6 +241,9 @@ def test_bundle_sd2ail_keeps_the_best_candidate_with_its_card(trained: Path, tmp
     assert f"{run['tau']:.6g} over {run['tau_frames']} frames" in card
     assert f"**{meta['eval']['mean']:.2f}**" in card and meta["eval"]["command"] in card
     assert f"{meta['eval']['machine']['cpu']}, {meta['eval']['date']}" in card  # the evaluation names its CPU and date
+    umask = os.umask(0)
+    os.umask(umask)
+    assert {f.stat().st_mode & 0o777 for f in kept.iterdir()} == {0o666 & ~umask}  # not lerobot's private 0600
     assert meta["eval"]["machine"]["torch"] == torch.__version__
     assert 'SD2AILPolicy.from_pretrained("data/sd2ail/tiny")' in card and DEMO_REPO_ID in card
 
