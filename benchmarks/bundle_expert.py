@@ -17,8 +17,10 @@ import shutil
 import statistics
 import subprocess
 import tempfile
+from datetime import date
 from pathlib import Path
 
+from lerobot_sd2ail.bench import machine
 from lerobot_sd2ail.datasets import read_sd2ail_metadata
 
 DATA = Path(__file__).resolve().parent.parent / "data"
@@ -51,6 +53,11 @@ def checkpoint_dir(train_dir: Path, step: int) -> Path:
     if not found:
         raise SystemExit(f"no checkpoint for step {step} in {train_dir / 'checkpoints'}")
     return found[0] / "pretrained_model"
+
+
+def measured_on() -> dict:
+    """The CPU and date of an evaluation: other kernels change the last digits of a rollout, and then its course."""
+    return {"machine": machine(), "date": date.today().isoformat()}
 
 
 def candidate_arguments(description: str | None, name_help: str, record: str) -> argparse.ArgumentParser:
@@ -119,6 +126,7 @@ def main() -> None:
             "episodes": args.eval_episodes,
             "returns": returns,
             **summary(returns),
+            **measured_on(),
         },
         "rejected": [
             {"checkpoint_step": s, **{f"eval_{k}": v for k, v in summary(r).items()}}

@@ -13,7 +13,6 @@ usage: python benchmarks/bundle_sd2ail.py --task Hopper-v5 --name hopper --train
 from __future__ import annotations
 
 import json
-from datetime import date
 from pathlib import Path
 
 from bundle_expert import (
@@ -25,11 +24,11 @@ from bundle_expert import (
     copy_checkpoint,
     eval_args,
     evaluate,
+    measured_on,
     summary,
 )
 
 from lerobot_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.bench import machine
 from lerobot_sd2ail.hub import read_summary, render_model_card
 
 
@@ -65,9 +64,10 @@ def main() -> None:
     rel = f"{data.name}/sd2ail/{args.name}"
     eval_command = " ".join(["lerobot-eval", *eval_args(rel, args.task, args.eval_episodes)])
     policy = SD2AILPolicy.from_pretrained(str(out))
-    host, day = machine(), date.today().isoformat()
+    measured = measured_on()
     card = render_model_card(policy, args.dataset_repo_id, None, None, summary=read_summary(out),
-                             evaluation=evaluation_text(returns[best], eval_command, host["cpu"], day), repo_id=rel)
+                             evaluation=evaluation_text(returns[best], eval_command, measured["machine"]["cpu"],
+                                                        measured["date"]), repo_id=rel)
     (out / "README.md").write_text(str(card) + "\n")
     meta = {
         "task": args.task,
@@ -76,7 +76,7 @@ def main() -> None:
         "checkpoint_step": best,
         "selection": args.selection,
         "eval": {"command": eval_command, "episodes": args.eval_episodes, "returns": returns[best],
-                 **summary(returns[best]), "machine": host, "date": day},
+                 **summary(returns[best]), **measured},
         "rejected": [{"checkpoint_step": s, **{f"eval_{k}": v for k, v in summary(r).items()}}
                      for s, r in returns.items() if s != best],
     }

@@ -200,6 +200,7 @@ def test_bundle_expert_keeps_the_best_candidate_and_records_its_demos(trained: P
     assert rerun.returncode == 0, rerun.stderr[-4000:]
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["per_task"][0]["metrics"]["sum_rewards"] == pytest.approx(meta["eval"]["returns"])
+    assert meta["eval"]["machine"]["torch"] == torch.__version__ and len(meta["eval"]["date"]) == 10  # YYYY-MM-DD
 
     demos = data / "tiny_expert"
     assert LeRobotDataset("local/tiny_expert", root=demos).num_episodes == 2
