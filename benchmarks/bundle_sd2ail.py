@@ -32,12 +32,13 @@ from lerobot_sd2ail import SD2AILPolicy
 from lerobot_sd2ail.hub import read_summary, render_model_card
 
 
-def evaluation_text(returns: list[float], command: str, cpu: str, day: str) -> str:
-    """The card's evaluation paragraph (the CPU and date: other kernels change the last digits of a rollout)."""
+def evaluation_text(returns: list[float], command: str, measured: dict) -> str:
+    """The card's evaluation paragraph, with the CPU and date of `measured` (see `measured_on`)."""
     stats = summary(returns)
     return (f"Average return **{stats['mean']:.2f}** (std {stats['std']:.2f}) over {len(returns)} episodes "
             f"(per episode: {', '.join(f'{r:.1f}' for r in returns)}), deterministic tanh(mean) actions, episode i "
-            f"reset with seed {EVAL_SEED} + i; {cpu}, {day}:\n\n```bash\n{command}\n```")
+            f"reset with seed {EVAL_SEED} + i; {measured['machine']['cpu']}, {measured['date']}:\n\n```bash\n"
+            f"{command}\n```")
 
 
 def main() -> None:
@@ -66,8 +67,7 @@ def main() -> None:
     policy = SD2AILPolicy.from_pretrained(str(out))
     measured = measured_on()
     card = render_model_card(policy, args.dataset_repo_id, None, None, summary=read_summary(out),
-                             evaluation=evaluation_text(returns[best], eval_command, measured["machine"]["cpu"],
-                                                        measured["date"]), repo_id=rel)
+                             evaluation=evaluation_text(returns[best], eval_command, measured), repo_id=rel)
     (out / "README.md").write_text(str(card) + "\n")
     meta = {
         "task": args.task,

@@ -4,7 +4,7 @@
 - `inspect.getsource` memoised: lerobot's parser (draccus) reads a config class's source again for every one of its
   fields to find their help texts, seconds of CPU at each lerobot-train / lerobot-eval start. What it parses is
   unchanged (`lerobot_sd2ail.train_args.sources_read_once` does the same within one parse; tests/test_bench.py checks
-  that lerobot-train's help text is the same with and without it).
+  that the policy config's help text is the same with and without it).
 
 pytest-xdist's workers start after conftest named this folder, so they run it too; conftest installs the guard in a
 process that started before (the controller, or the single process of `-n 0`).
