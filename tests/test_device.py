@@ -4,7 +4,6 @@ devices; the optional torch.compile of the diffusion passes computes what the ea
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -16,7 +15,6 @@ from lerobot_sd2ail.run_state import RunRNG
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 DEVICES = ["cpu", pytest.param("cuda", marks=CUDA)]
-BIN = Path(sys.executable).parent
 
 
 def run_tensors(run) -> dict[str, Tensor]:
@@ -65,8 +63,9 @@ def test_the_run_rng_leaves_the_global_stream_untouched_and_continues_its_own():
 
 @CUDA
 def test_a_gpu_checkpoint_evaluates_on_the_cpu_and_resumes_on_the_gpu(hopper_demos, tmp_path):
-    from safetensors.torch import load_file
-    from test_train import TINY, data_args, train
+    """Resumed on the GPU, a run holds the weights, buffers and counters of the uninterrupted one (floats to 1e-5);
+    lerobot-eval of its checkpoint on the CPU scores what the policy loaded on the CPU earns in a plain gym env."""
+    from test_train import TINY, assert_eval_matches_plain_gym, assert_same_run_state, data_args, train
 
     gpu = [a.replace("--policy.device=cpu", "--policy.device=cuda") for a in TINY]
     common = [*gpu, *data_args(hopper_demos), "--save_freq=60", "--eval_freq=0"]
@@ -74,14 +73,8 @@ def test_a_gpu_checkpoint_evaluates_on_the_cpu_and_resumes_on_the_gpu(hopper_dem
     train([*common, "--steps=60", f"--output_dir={tmp_path / 'split'}"])
     config = tmp_path / "split/checkpoints/last/pretrained_model/train_config.json"
     train([f"--config_path={config}", "--resume=true", "--steps=120"])
-    a = load_file(str(tmp_path / "straight/checkpoints/000120/pretrained_model/model.safetensors"))
-    b = load_file(str(tmp_path / "split/checkpoints/000120/pretrained_model/model.safetensors"))
-    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)
-    checkpoint = tmp_path / "straight/checkpoints/last/pretrained_model"
-    out = subprocess.run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
-                          "--env.type=mujoco", "--env.task=Hopper-v5", "--eval.n_episodes=1", "--eval.batch_size=1",
-                          f"--output_dir={tmp_path / 'eval'}"], capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
+    assert_same_run_state(tmp_path / "straight/checkpoints/000120", tmp_path / "split/checkpoints/000120", atol=1e-5)
+    assert_eval_matches_plain_gym(tmp_path / "straight/checkpoints/last/pretrained_model", tmp_path / "eval")
 
 
 def small_diffusion() -> GaussianDiffusion:

@@ -91,6 +91,42 @@ def test_train_writes_checkpoints_with_buffers(trained: Path, hopper_demos: Path
     assert scalars["env.episodes"] - 1 <= breaks <= scalars["env.episodes"]
 
 
+def assert_same_run_state(a: Path, b: Path, atol: float = 0.0) -> None:
+    """Two checkpoints (checkpoints/<step> folders) hold the same weights, buffers and counters: byte for byte, or
+    with floats within `atol` (where float summation order may differ, as on a GPU)."""
+    for part in ("pretrained_model/model.safetensors", "sd2ail_state/buffers.safetensors"):
+        ta, tb = (load_file(str(root / part)) for root in (a, b))
+        assert ta.keys() == tb.keys(), part
+        differ = [k for k in ta if not (torch.equal(ta[k], tb[k]) or (
+            atol > 0 and ta[k].is_floating_point() and torch.allclose(ta[k], tb[k], rtol=0.0, atol=atol)))]
+        assert not differ, f"{part}: {differ}"
+    sa, sb = (json.loads((root / "sd2ail_state" / "state.json").read_text()) for root in (a, b))
+    floats = [k for k, v in sa.items() if isinstance(v, float)]
+    assert {k: v for k, v in sa.items() if k not in floats} == {k: v for k, v in sb.items() if k not in floats}
+    assert [sa[k] for k in floats] == pytest.approx([sb.get(k) for k in floats], rel=0.0, abs=atol)
+
+
+def assert_eval_matches_plain_gym(model: Path, out: Path, episodes: int = 2) -> None:
+    """lerobot-eval on the CPU with --seed=7, one env at a time (episode i from seed 7 + i), returns per episode what
+    the checkpoint's deterministic policy, loaded on the CPU, earns in a plain gym Hopper-v5 reset with that seed."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    done = subprocess.run(
+        [str(BIN / "lerobot-eval"), f"--policy.path={model}", "--env.type=mujoco", "--env.task=Hopper-v5",
+         "--env.render_every=0", f"--eval.n_episodes={episodes}", "--eval.batch_size=1", "--seed=7",
+         "--policy.device=cpu", f"--output_dir={out}"],
+        env=ENV, capture_output=True, text=True, timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    rewards = info["per_task"][0]["metrics"]["sum_rewards"]
+    assert info["overall"]["n_episodes"] == episodes and len(rewards) == episodes
+    config = PreTrainedConfig.from_pretrained(model)
+    config.device = "cpu"
+    policy = SD2AILPolicy.from_pretrained(model, config=config)
+    assert rewards == pytest.approx([plain_episode(policy, seed=7 + i)[0] for i in range(episodes)], rel=1e-5)
+
+
 def plain_episode(policy: SD2AILPolicy, seed: int) -> tuple[float, int, bool, np.ndarray]:
     """(return, steps, terminated, last observation) of one deterministic episode in a plain gym Hopper-v5."""
     env = gym.make("Hopper-v5")
@@ -148,19 +184,7 @@ def test_fine_tuning_from_a_checkpoint_keeps_its_observation_statistics(trained:
 def test_lerobot_eval_on_the_checkpoint_scores_what_a_plain_gym_rollout_scores(trained: Path, tmp_path: Path):
     """lerobot-eval --seed=7 (one env at a time: episode i from seed 7 + i) returns, per episode, what the
     checkpoint's deterministic policy earns in a plain gym Hopper-v5 reset with the same seed."""
-    model = trained / "checkpoints" / "last" / "pretrained_model"
-    out = subprocess.run(
-        [str(BIN / "lerobot-eval"), f"--policy.path={model}", "--env.type=mujoco", "--env.task=Hopper-v5",
-         "--env.render_every=0", "--eval.n_episodes=2", "--eval.batch_size=1", "--seed=7", "--policy.device=cpu",
-         f"--output_dir={tmp_path / 'eval'}"],
-        env=ENV, capture_output=True, text=True, timeout=600,
-    )
-    assert out.returncode == 0, out.stderr[-4000:]
-    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    rewards = info["per_task"][0]["metrics"]["sum_rewards"]
-    assert info["overall"]["n_episodes"] == 2 and len(rewards) == 2
-    policy = SD2AILPolicy.from_pretrained(model)
-    assert rewards == pytest.approx([plain_episode(policy, seed=7 + i)[0] for i in range(2)], rel=1e-5)
+    assert_eval_matches_plain_gym(trained / "checkpoints" / "last" / "pretrained_model", tmp_path / "eval")
 
 
 @pytest.mark.slow
@@ -346,15 +370,8 @@ def test_resume_is_exact(hopper_demos, tmp_path: Path):
     train([*common, "--steps=60", f"--output_dir={split}"])
     config = split / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     train([f"--config_path={config}", "--resume=true", "--steps=120"])
-    a = load_file(str(straight / "checkpoints/000120/pretrained_model/model.safetensors"))
-    b = load_file(str(split / "checkpoints/000120/pretrained_model/model.safetensors"))
-    assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
-    sa = load_file(str(straight / "checkpoints/000120/sd2ail_state/buffers.safetensors"))
-    sb = load_file(str(split / "checkpoints/000120/sd2ail_state/buffers.safetensors"))
-    assert sa.keys() == sb.keys() and all((sa[k] == sb[k]).all() for k in sa)
-    scalars_a = json.loads((straight / "checkpoints/000120/sd2ail_state/state.json").read_text())
-    scalars_b = json.loads((split / "checkpoints/000120/sd2ail_state/state.json").read_text())
-    assert scalars_a == scalars_b and scalars_a["env.steps"] == 120
+    assert_same_run_state(straight / "checkpoints/000120", split / "checkpoints/000120")
+    assert json.loads((split / "checkpoints/000120/sd2ail_state/state.json").read_text())["env.steps"] == 120
 
 
 @pytest.mark.slow
@@ -496,8 +513,4 @@ def test_sigterm_writes_a_checkpoint_then_the_run_resumes_as_if_never_stopped(ho
     assert int((out / "checkpoints" / "last").resolve().name) == step + 20
     straight = tmp_path / "straight"  # the same run without the signal: identical weights, buffers and counters
     train([*common, f"--steps={step + 20}", f"--save_freq={step + 20}", f"--output_dir={straight}"])
-    for part in ("pretrained_model/model.safetensors", "sd2ail_state/buffers.safetensors"):
-        a, b = (load_file(str(root / "checkpoints" / "last" / part)) for root in (straight, out))
-        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), part
-    assert json.loads((straight / "checkpoints/last/sd2ail_state/state.json").read_text()) == \
-        json.loads((out / "checkpoints/last/sd2ail_state/state.json").read_text())
+    assert_same_run_state(straight / "checkpoints" / "last", out / "checkpoints" / "last")
