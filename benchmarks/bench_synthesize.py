@@ -165,7 +165,7 @@ def main() -> None:
     report = {"benchmark": "synthesize", "checkpoint": relative(path), "checkpoint_step": read_summary(path)["step"],
               "start": "noise" if frames is None else f"experts: {' '.join(experts[1:])}",
               "disc_hidden_dim": config["disc_hidden_dim"], "diffusion_steps": config["diffusion_steps"],
-              "torch_threads": 1, "machine": machine(),
+              "torch_threads": 1, "machine": machine(), "date": time.strftime("%Y-%m-%d"),
               "load_average_1min": os.getloadavg()[0], "sampling": rates, "sampling_2_threads": two_threads,
               "end_to_end": e2e}
     args.out.parent.mkdir(parents=True, exist_ok=True)
