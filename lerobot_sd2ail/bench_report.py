@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import math
 import re
@@ -199,12 +200,17 @@ def _band(ax, x: list[int], values: np.ndarray, label: str, **style) -> None:
     ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
 
 
+def require_matplotlib() -> None:
+    """The report's plots need matplotlib (the `bench` extra)."""
+    if importlib.util.find_spec("matplotlib") is None:
+        raise BenchError("the bench plots need matplotlib: pip install 'lerobot_policy_sd2ail[bench]'")
+
+
 def plot_group(out: Path, task: str, n: int, runs: list[dict], expert_return: float) -> list[Path]:
     """curves_<task>_traj<n>.png (mean ± std over seeds, expert line) and analysis_<task>_traj<n>.png."""
-    try:
-        import matplotlib
-    except ModuleNotFoundError:
-        raise BenchError("the bench plots need matplotlib: pip install 'lerobot_policy_sd2ail[bench]'") from None
+    require_matplotlib()
+    import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

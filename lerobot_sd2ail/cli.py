@@ -19,7 +19,7 @@ from lerobot.utils.constants import HF_LEROBOT_HOME
 from lerobot.utils.random_utils import set_seed
 
 from lerobot_sd2ail.bench import TASKS, VARIANTS, Run, plan
-from lerobot_sd2ail.bench_report import write_report
+from lerobot_sd2ail.bench_report import require_matplotlib, write_report
 from lerobot_sd2ail.converters import convert_dataset
 from lerobot_sd2ail.datasets import (
     ActionBoundsError,
@@ -28,7 +28,7 @@ from lerobot_sd2ail.datasets import (
     read_sd2ail_metadata,
     write_expert_dataset,
 )
-from lerobot_sd2ail.errors import CheckpointError, InputError, SD2AILError
+from lerobot_sd2ail.errors import CheckpointError, InputError, plugin_error_in_chain
 from lerobot_sd2ail.process import tune_allocator
 from lerobot_sd2ail.recording import load_policy, rollout
 
@@ -281,6 +281,7 @@ def run_bench(args: argparse.Namespace) -> int:
         print(f"{len(states)} runs: {states.count('done')} done, {states.count('resume')} to resume, "
               f"{states.count('fresh')} to start")
         return 0
+    require_matplotlib()  # the report's plots: refused now, not after the runs
     failed: list[Run] = []
     if not args.report_only:
         try:
@@ -305,7 +306,7 @@ def add_bench(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--trajectories", nargs="+", type=_positive_int, default=[1, 4, 16],
                         help="expert trajectories per run: episodes 0..n-1 of the dataset")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help=f"of: {', '.join(VARIANTS)}")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--seeds", nargs="+", type=_non_negative_int, default=[0, 1, 2])
     parser.add_argument("--diffusion-steps", nargs="+", type=_positive_int, metavar="T",
                         help="T ablation: one run per T for the diffusion variants (default: the preset's T)")
     parser.add_argument("--steps", type=_positive_int, help="lerobot-train steps = env steps (default: the preset's)")
@@ -339,9 +340,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except SD2AILError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return e.exit_code
+    except Exception as e:  # a plugin error, also where draccus wraps it (a checkpoint's config out of range)
+        found = plugin_error_in_chain(e)
+        if found is None:
+            raise
+        print(f"error: {found}", file=sys.stderr)
+        return found.exit_code
 
 
 if __name__ == "__main__":

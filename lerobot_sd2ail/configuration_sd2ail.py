@@ -114,7 +114,7 @@ class SD2AILConfig(PreTrainedConfig):
     discriminator_type: str = "diffusion"  # "diffusion": D = mean_t exp(-L_diff) (DiffAIL/SD2AIL); "mlp": GAIL-style
     use_pseudo_experts: bool = True  # synthesise pseudo-experts by reverse diffusion and train D on them
     use_pedr: bool = True  # prioritized expert demonstration replay; False: uniform sampling, unit weights
-    behavior_cloning: bool = False  # BC row: the actor maximises log pi(a_E|s_E) on the experts; no env, no D, no Q
+    behavior_cloning: bool = False  # BC row: the actor minimises bc_loss on the experts; no env, no D, no Q
 
     # every training tensor (buffers, sum trees, RNG streams, networks) lives here; "cpu" unless asked (not lerobot's
     # auto-selected GPU): "cuda" trains on a GPU
@@ -133,7 +133,7 @@ class SD2AILConfig(PreTrainedConfig):
     # behaviour-cloning term on the actor (deviation): loss_pi + lambda * L_BC on a batch of real expert frames,
     # lambda going linearly from bc_weight to 0 over bc_anneal_steps updates (0: off, the paper). bc_loss: "nll" =
     # -log pi(a_E|s_E) (also sharpens sigma, against the temperature's entropy target); "mse" = ||tanh(mu(s_E)) -
-    # a_E||^2 summed over action dims (the mean action only)
+    # a_E||^2 summed over action dims (the mean action only). The behavior_cloning row trains on bc_loss alone
     bc_weight: float = 0.0
     bc_anneal_steps: int = 50_000
     bc_loss: str = "nll"
@@ -215,6 +215,7 @@ class SD2AILConfig(PreTrainedConfig):
     # --- logging ---
     log_freq: int = 1000  # console/wandb log of SD2AIL metrics every N updates (0: never)
 
+    # IDENTITY only: the observation normalisation and the action map live in the model (normalize_observations)
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
@@ -246,6 +247,12 @@ class SD2AILConfig(PreTrainedConfig):
             raise ConfigError(
                 f"disc_inference_precision must be one of {INFERENCE_PRECISIONS}, got '{self.disc_inference_precision}'"
             )
+        normalised = sorted(k for k, mode in self.normalization_mapping.items() if mode != NormalizationMode.IDENTITY)
+        if normalised:
+            mode = self.normalization_mapping[normalised[0]]
+            raise ConfigError(f"normalization_mapping must be IDENTITY for every feature type, got {normalised[0]}="
+                              f"{getattr(mode, 'value', mode)}: SD2AIL normalises observations and maps actions "
+                              "inside the model (see normalize_observations)")
         check_ranges(self)
         pseudo_io = {"pseudo_seed_dataset": self.pseudo_seed_dataset, "pseudo_export": self.pseudo_export,
                      "pseudo_export_repo_id": self.pseudo_export_repo_id}

@@ -214,7 +214,7 @@ class SD2AILPolicy(PreTrainedPolicy):
         run.did_update = False
         if cfg.behavior_cloning:
             _, x_e, _ = run.experts.sample(cfg.agent_batch_size, eta=0.0)
-            loss = -self.sac.actor.log_prob(x_e[:, : cfg.obs_dim], x_e[:, cfg.obs_dim :]).mean()  # max log pi(a_E|s_E)
+            loss = self.sac.actor.bc_loss(x_e[:, : cfg.obs_dim], x_e[:, cfg.obs_dim :], cfg.bc_loss)  # on (s_E, a_E)
             run.updates += 1
             return loss, run.log(cfg, {"loss_bc": loss.detach()}, None, self.normalize_obs)
         run.collect(cfg.env_steps_per_update, cfg.warmup_steps, cfg.action_dim, self.explore)

@@ -66,6 +66,16 @@ def synthesize(*extra: str) -> callable:
                         "test/synth", "--root", str(tmp / "out" / "ds"), *extra]
 
 
+def synthesize_from_a_config_out_of_range(tmp: Path) -> list[str]:
+    """A copy of a checkpoint whose config.json holds a value SD2AILConfig refuses (draccus wraps the error)."""
+    checkpoint = tmp / "checkpoint"
+    shutil.copytree(EXPERTS / "hopper", checkpoint)
+    config = json.loads((checkpoint / "config.json").read_text())
+    (checkpoint / "config.json").write_text(json.dumps({**config, "disc_lr": -1.0}))
+    return ["synthesize", "--policy.path", str(checkpoint), "--num-samples", "10", "--repo-id", "test/synth",
+            "--root", str(tmp / "out" / "ds")]
+
+
 def strong_actions(arrays: dict) -> None:
     arrays["actions"] = arrays["actions"] * 5.0
 
@@ -138,7 +148,11 @@ CLI_CASES = {
     "text episodes": (lambda tmp: ["record", "--policy.path", POLICY, "--episodes", "two", *out(tmp)], 2,
                       "argument --episodes: must be an integer >= 1, got 'two'"),
     "negative seed": (record(POLICY, "--seed", "-1"), 2, "argument --seed: must be an integer >= 0, got -1"),
+    "bench negative seed": (lambda tmp: ["bench", "--out", str(tmp / "out"), "--seeds", "0", "-1"], 2,
+                            "argument --seeds: must be an integer >= 0, got -1"),
     # synthesize
+    "checkpoint config out of range": (synthesize_from_a_config_out_of_range, 2,
+                                       "error: disc_lr must be a finite number in (0, inf), got -1.0"),
     "tau nan": (synthesize("--tau", "nan"), 2, f"{TAU}nan"),
     "tau -5": (synthesize("--tau", "-5"), 2, f"{TAU}-5"),
     "tau 0": (synthesize("--tau", "0"), 2, f"{TAU}0"),

@@ -130,6 +130,16 @@ def test_train_arguments_lerobot_train_would_refuse_are_one_line_errors_before_a
     assert not out.exists()
 
 
+def test_without_matplotlib_the_bench_refuses_before_any_run(hopper_demos, tmp_path, capsys, monkeypatch):
+    """The report's plots need matplotlib: without it the bench stops before starting runs, not after them."""
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ModuleNotFoundError
+    out = tmp_path / "out"
+    assert main(bench_argv(out, hopper_demos)) == 2
+    err = capsys.readouterr().err
+    assert err == "error: the bench plots need matplotlib: pip install 'lerobot_policy_sd2ail[bench]'\n"
+    assert not out.exists()
+
+
 def test_train_arguments_lerobot_train_accepts_pass_the_check_and_each_task_variant_and_t_is_parsed(
         hopper_demos, tmp_path, capsys, monkeypatch):
     """lerobot's own parser: plugin-discovery arguments are accepted (draccus alone would refuse them); the check

@@ -3,6 +3,7 @@
 import math
 
 import pytest
+from lerobot.configs.types import NormalizationMode
 
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.envs import MujocoEnv
@@ -40,6 +41,9 @@ REFUSED = [
     ({"bc_anneal_steps": 0}, "bc_anneal_steps " + INT.format(1, 0)),
     ({"bc_weight": -1.0}, "bc_weight " + NUM.format("[0, inf)", -1.0)),
     ({"bc_loss": "l1"}, "bc_loss must be one of ('nll', 'mse'), got 'l1'"),
+    ({"normalization_mapping": {"STATE": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.IDENTITY}},
+     "normalization_mapping must be IDENTITY for every feature type, got STATE=MEAN_STD: SD2AIL normalises "
+     "observations and maps actions inside the model (see normalize_observations)"),
     ({"reward_form": "airl"}, "reward_form must be one of ('softplus', 'logit'), got 'airl'"),
     ({"obs_std_floor": 0.0}, "obs_std_floor " + NUM.format("(0, inf)", 0.0)),
     ({"obs_clip": -1.0}, "obs_clip " + NUM.format("[0, inf)", -1.0)),

@@ -208,6 +208,34 @@ def test_every_variant_builds_and_trains_as_its_name_says(hopper_demos, override
     assert ("loss_gp" in metrics) == ("gradient_penalty_weight" in overrides)
 
 
+@pytest.mark.parametrize("bc_loss", ["nll", "mse"])
+def test_the_bc_row_trains_on_the_chosen_bc_loss_of_the_expert_batch_it_draws(hopper_demos, bc_loss):
+    policy = make(hopper_demos, behavior_cloning=True, bc_loss=bc_loss)
+    policy.forward({})  # starts the run
+    experts, drawn = policy.online_run.experts, []
+    sample = experts.sample
+
+    def recorded(*args, **kwargs):
+        drawn.append(sample(*args, **kwargs))
+        return drawn[-1]
+
+    experts.sample = recorded
+    loss, metrics = policy.forward({})
+    (_, x_e, _), = drawn
+    s, a = x_e[:, :11], x_e[:, 11:]
+    with torch.no_grad():
+        mean, log_std = policy.sac.actor.distribution(s)
+        if bc_loss == "mse":  # ||tanh(mu(s_E)) - a_E||^2, summed over action dims
+            expected = (torch.tanh(mean) - a).pow(2).sum(-1).mean()
+        else:  # -log pi(a_E|s_E) of the tanh-squashed Gaussian
+            u = torch.atanh(a.clamp(-1 + 1e-6, 1 - 1e-6))
+            tanh = torch.distributions.transforms.TanhTransform()
+            expected = -(torch.distributions.Normal(mean, log_std.exp()).log_prob(u)
+                         - tanh.log_abs_det_jacobian(u, a)).sum(-1).mean()
+    assert x_e.shape[0] == policy.config.agent_batch_size
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-4)
+
+
 def test_temperature_lr_zero_keeps_alpha_fixed(hopper_demos):
     tuned = make(hopper_demos, init_temperature=0.1)
     fixed = make(hopper_demos, init_temperature=0.1, temperature_lr=0.0)
