@@ -148,7 +148,7 @@ class SD2AILConfig(PreTrainedConfig):
     beta_start: float = 1e-4  # beta_1 of the linear schedule
     beta_end: float = 2e-2  # beta_T
     disc_hidden_dim: int = 256  # width of the noise predictor eps_phi (reference: 256 Hopper, 128 others)
-    disc_num_layers: int = 3  # hidden Linear+Mish blocks of eps_phi
+    disc_num_layers: int = 3  # hidden Linear+Mish blocks of eps_phi (the mlp discriminator has 2 tanh layers)
     time_embed_dim: int = 16  # sinusoidal embedding of t
     disc_inference_precision: str = "auto"  # no-grad D passes (reward, filter, sampling): auto|bfloat16|float32
     disc_lr: float = 3e-5  # Adam lr of the discriminator (reference)
@@ -162,7 +162,9 @@ class SD2AILConfig(PreTrainedConfig):
     num_generated_per_update: int = 256  # reverse-diffused samples per update, kept only if D > tau
     synthesis_start: str = "noise"  # x_T of the reverse chain: "noise" = N(0, I) (paper); "experts" = real expert
     # frames of the batch noised to step T, the distribution the forward process ends in (deviation)
-    tau_init: float = 1.0  # tau before the first real-expert batch (nothing is admitted)
+    # tau logged (and in sd2ail_summary.json) before the first synthesis; each synthesis takes tau = mean D of its
+    # update's real-expert batch
+    tau_init: float = 1.0
     pseudo_buffer_capacity: int = 100_000  # pooled FIFO pseudo-expert buffer
     pseudo_to_real_ratio: int = 7  # pseudo : real experts per discriminator batch (7k : k)
     pseudo_seed_dataset: str | None = None  # pseudo-expert dataset (folder or Hub id) pre-filling the buffer

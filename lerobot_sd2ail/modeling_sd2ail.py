@@ -38,6 +38,7 @@ from lerobot_sd2ail.online import OnlineRun
 from lerobot_sd2ail.preflight import check_env_fits
 from lerobot_sd2ail.process import apply_training_settings
 from lerobot_sd2ail.pseudo_experts import synthesize
+from lerobot_sd2ail.run_state import STATE_DIR, check_state_files
 from lerobot_sd2ail.sac import SAC
 from lerobot_sd2ail.synthetic import to_model_space
 
@@ -80,6 +81,8 @@ class SD2AILPolicy(PreTrainedPolicy):
         self.train_context: TrainContext | None = find_train_context()
         self.dataset_meta: LeRobotDatasetMetadata | None = dataset_meta
         self.online_run: OnlineRun | None = None  # built at the first update inside lerobot-train
+        if self._resuming:  # before the experts and the env are loaded
+            check_state_files(self.train_context.resume_dir / STATE_DIR)
         if dataset_meta is not None:
             resolve_task(config, self.train_context, dataset_meta)
         self._experts = self._load_experts() if dataset_meta is not None else None  # validated before training

@@ -75,13 +75,18 @@ def save_state(directory: Path, tensors: dict[str, torch.Tensor], scalars: dict)
     (directory / STATE_SCALARS).write_text(json.dumps(scalars))
 
 
-def load_state(directory: Path) -> tuple[dict[str, torch.Tensor], dict]:
-    """Read what `save_state` wrote; a clear error if it is missing or corrupted."""
-    tensor_file, scalar_file = directory / STATE_TENSORS, directory / STATE_SCALARS
-    if not tensor_file.is_file() or not scalar_file.is_file():
+def check_state_files(directory: Path) -> None:
+    """A clear error if the files `save_state` writes are not in `directory`."""
+    if not (directory / STATE_TENSORS).is_file() or not (directory / STATE_SCALARS).is_file():
         raise CheckpointError(
             f"cannot resume exactly: {directory} lacks {STATE_TENSORS}/{STATE_SCALARS} (buffers and env state)"
         )
+
+
+def load_state(directory: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """Read what `save_state` wrote; a clear error if it is missing or corrupted."""
+    check_state_files(directory)
+    tensor_file, scalar_file = directory / STATE_TENSORS, directory / STATE_SCALARS
     try:
         return load_file(str(tensor_file)), json.loads(scalar_file.read_text())
     except Exception as e:  # safetensors raises its own error types

@@ -418,6 +418,23 @@ def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(tr
     assert local_files(run) == before
 
 
+@pytest.mark.slow
+def test_resuming_without_the_training_state_fails_before_the_run_starts_and_keeps_the_checkpoint(trained: Path,
+                                                                                                   tmp_path: Path):
+    run = tmp_path / "run"
+    shutil.copytree(trained, run, symlinks=True)
+    state = run / "checkpoints" / "last" / "sd2ail_state"
+    (state / "state.json").unlink()
+    before = local_files(run)
+    config = run / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    out = train([f"--config_path={config}", "--resume=true", "--steps=220", f"--output_dir={run}"], check=False)
+    log = out.stdout + out.stderr
+    assert out.returncode != 0, log[-3000:]
+    assert f"error: cannot resume exactly: {state} lacks buffers.safetensors/state.json" in log, log[-3000:]
+    assert "expert trajectories" not in log  # the run (experts, buffers, env) was never built
+    assert local_files(run) == before
+
+
 @pytest.mark.parametrize("text, complete", [('{"step": 5}', True), ('{"step": 4}', False), ("{}", False),
                                             ("[5]", False), ("{not json", False), (None, False)])
 def test_a_checkpoint_is_complete_only_with_a_readable_step_that_last_names(tmp_path: Path, text, complete):
