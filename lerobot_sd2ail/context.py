@@ -82,6 +82,9 @@ def resolve_task(config: SD2AILConfig, context: TrainContext | None, meta: LeRob
             f"sd2ail cannot tell which env dataset '{meta.repo_id}' comes from: pass --env.type=mujoco "
             "--env.task=<Gymnasium id> (or --policy.env_task=<id>), or record it with `lerobot-sd2ail record`"
         )
+    if config.env_task_kwargs and task == env_task and dict(config.env_task_kwargs) != env_kwargs:
+        raise ConfigError(f"--policy.env_task_kwargs={dict(config.env_task_kwargs)} contradicts --env.task_kwargs="
+                          f"{env_kwargs}, the env lerobot-train evaluates on: set --env.task_kwargs alone")
     kwargs = dict(config.env_task_kwargs or (env_kwargs if task == env_task else data_kwargs))
     spaces = task_spaces(task, kwargs)
     obs_dim, act_dim = spaces.obs_dim, spaces.act_dim

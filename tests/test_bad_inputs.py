@@ -221,6 +221,10 @@ TRAIN_CASES = {
                                                      "Ant-v5)"),
     "env of other dims": (demos("--env.task=Walker2d-v5"),
                           f"dataset '{DEMO_REPO_ID}' has observation.state dim 11 but Walker2d-v5 expects dim 17"),
+    "task kwargs contradict": (demos('--policy.env_task_kwargs={"terminate_when_unhealthy": false}'),
+                               "--policy.env_task_kwargs={{'terminate_when_unhealthy': False}} contradicts "
+                               "--env.task_kwargs={{}}, the env lerobot-train evaluates on: set --env.task_kwargs "
+                               "alone"),
     "no update after warm-up": (demos("--steps=40"), "--steps=40 gives 40 env steps, not more than the 50 random "
                                                      "warm-up steps: no update would happen (lower "
                                                      "--policy.warmup_steps)"),
