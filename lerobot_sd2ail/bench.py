@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_sd2ail import internals
-from lerobot_sd2ail.datasets import METADATA_PATH
+from lerobot_sd2ail.datasets import METADATA_PATH, read_sd2ail_metadata
 from lerobot_sd2ail.errors import InputError
 from lerobot_sd2ail.process import libc
 from lerobot_sd2ail.train_args import check_train_args
@@ -112,7 +112,7 @@ def load_expert(task: str, root: Path, trajectories: int) -> Expert:
         raise BenchError(f"no LeRobotDataset at {root} (task '{task}'): missing meta/info.json")
     if not meta_path.is_file():
         raise BenchError(f"dataset {root} has no {METADATA_PATH} (record it with `lerobot-sd2ail record`)")
-    meta = json.loads(meta_path.read_text())
+    meta = read_sd2ail_metadata(root)
     if meta.get("task") != TASKS[task]:
         raise BenchError(f"dataset {root} is of {meta.get('task')}, not {TASKS[task]} (task '{task}')")
     returns = meta.get("episode_returns") or []

@@ -221,7 +221,12 @@ def validate_arrays(
 def read_sd2ail_metadata(root: str | Path) -> dict | None:
     """The `meta/sd2ail.json` of the dataset at `root`, or None if it has none."""
     path = Path(root) / METADATA_PATH
-    return json.loads(path.read_text()) if path.is_file() else None
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetValidationError(f"{path} is not valid JSON ({e})") from None
 
 
 def check_new_root(root: Path) -> None:

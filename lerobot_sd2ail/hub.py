@@ -107,7 +107,12 @@ def checkpoint_dir(spec: str) -> tuple[Path, str]:
 def read_summary(directory: Path) -> dict[str, Any]:
     """The checkpoint summary written by `write_checkpoint_extras` ({} for checkpoints without one)."""
     path = directory / SUMMARY_FILE
-    return json.loads(path.read_text()) if path.is_file() else {}
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path} is not valid JSON ({e})") from None
 
 
 @torch.no_grad()

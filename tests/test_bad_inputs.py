@@ -6,6 +6,7 @@ folder and the demo dataset, byte for byte; no output folder)."""
 import json
 import shutil
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,8 @@ TASK = "Hopper-v5"
 REPO_ID = "test/hopper"
 POLICY = f"{__name__}:tanh_policy"
 EXPERTS = Path(__file__).parent.parent / "data" / "experts"
+SD2AIL_HOPPER = Path(__file__).parent.parent / "data" / "sd2ail" / "hopper"
+HOPPER_EXPERT = Path(__file__).parent.parent / "data" / "hopper_expert"
 TAU = "argument --tau: must be a number in (0, 1) (D lies in (0, 1)), got "
 D4RL_EPISODES = ((0, 7), (7, 15), (15, 25))  # source_files.d4rl_arrays: a terminal at 6, a timeout at 14
 
@@ -66,14 +69,15 @@ def synthesize(*extra: str) -> callable:
                         "test/synth", "--root", str(tmp / "out" / "ds"), *extra]
 
 
-def synthesize_from_a_config_out_of_range(tmp: Path) -> list[str]:
-    """A copy of a checkpoint whose config.json holds a value SD2AILConfig refuses (draccus wraps the error)."""
-    checkpoint = tmp / "checkpoint"
-    shutil.copytree(EXPERTS / "hopper", checkpoint)
-    config = json.loads((checkpoint / "config.json").read_text())
-    (checkpoint / "config.json").write_text(json.dumps({**config, "disc_lr": -1.0}))
-    return ["synthesize", "--policy.path", str(checkpoint), "--num-samples", "10", "--repo-id", "test/synth",
-            "--root", str(tmp / "out" / "ds")]
+def synthesize_from_a_changed_copy(name: str, change: Callable[[str], str]) -> Callable[[Path], list[str]]:
+    """synthesize from a copy of the bundled SD2AIL checkpoint whose file `name` is rewritten by `change`."""
+    def argv(tmp: Path) -> list[str]:
+        checkpoint = tmp / "checkpoint"
+        shutil.copytree(SD2AIL_HOPPER, checkpoint)
+        (checkpoint / name).write_text(change((checkpoint / name).read_text()))
+        return ["synthesize", "--policy.path", str(checkpoint), "--num-samples", "10", "--repo-id", "test/synth",
+                "--root", str(tmp / "out" / "ds"), "--expert-dataset", str(HOPPER_EXPERT)]
+    return argv
 
 
 def strong_actions(arrays: dict) -> None:
@@ -151,8 +155,11 @@ CLI_CASES = {
     "bench negative seed": (lambda tmp: ["bench", "--out", str(tmp / "out"), "--seeds", "0", "-1"], 2,
                             "argument --seeds: must be an integer >= 0, got -1"),
     # synthesize
-    "checkpoint config out of range": (synthesize_from_a_config_out_of_range, 2,
-                                       "error: disc_lr must be a finite number in (0, inf), got -1.0"),
+    "checkpoint config out of range": (  # draccus wraps SD2AILConfig's error
+        synthesize_from_a_changed_copy("config.json", lambda text: json.dumps({**json.loads(text), "disc_lr": -1.0})),
+        2, "error: disc_lr must be a finite number in (0, inf), got -1.0"),
+    "corrupt summary": (synthesize_from_a_changed_copy("sd2ail_summary.json", lambda text: "{not json"), 2,
+                        "sd2ail_summary.json is not valid JSON (Expecting property name enclosed in double quotes"),
     "tau nan": (synthesize("--tau", "nan"), 2, f"{TAU}nan"),
     "tau -5": (synthesize("--tau", "-5"), 2, f"{TAU}-5"),
     "tau 0": (synthesize("--tau", "0"), 2, f"{TAU}0"),

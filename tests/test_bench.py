@@ -130,6 +130,18 @@ def test_train_arguments_lerobot_train_would_refuse_are_one_line_errors_before_a
     assert not out.exists()
 
 
+def test_an_expert_dataset_with_corrupt_metadata_is_one_line_error(hopper_demos, tmp_path, capsys):
+    demos = tmp_path / "demos"
+    shutil.copytree(hopper_demos, demos)
+    (demos / "meta" / "sd2ail.json").write_text('{"task": "Hopper-v5",')
+    out = tmp_path / "out"
+    argv = bench_argv(out, demos)
+    assert main([*argv[: argv.index("--")], "--dry-run", *argv[argv.index("--") :]]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {demos}/meta/sd2ail.json is not valid JSON (Expecting") and err.count("\n") == 1
+    assert not out.exists()
+
+
 def test_without_matplotlib_the_bench_refuses_before_any_run(hopper_demos, tmp_path, capsys, monkeypatch):
     """The report's plots need matplotlib: without it the bench stops before starting runs, not after them."""
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ModuleNotFoundError
