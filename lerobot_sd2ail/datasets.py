@@ -2,7 +2,7 @@
 
 Every dataset holds `observation.state`, `action`, `next.reward`, `next.done` (= terminated) and
 `next.truncated` per frame, the Gymnasium task id as the frame's task, and `meta/sd2ail.json` (task, task kwargs,
-source, seed, per-episode returns and lengths). Nothing reaches disk before `validate_arrays` has passed.
+source, seed, per-episode returns and lengths). Nothing reaches disk before `check_arrays` has passed.
 """
 
 from __future__ import annotations
@@ -203,19 +203,6 @@ def check_arrays(
     if rewards is not None:
         _check_finite(REWARD, rewards, lengths, ids)
     check_action_bounds(actions, spaces, task, lengths, ids)
-
-
-def validate_arrays(
-    observations: np.ndarray,
-    actions: np.ndarray,
-    episode_lengths: Sequence[int],
-    task: str,
-    task_kwargs: TaskKwargs | None = None,
-    rewards: np.ndarray | None = None,
-) -> None:
-    """Check expert frames against `task`'s spaces: dims, dtypes, finite values, episode lengths, action bounds."""
-    check_arrays(np.asarray(observations), np.asarray(actions), episode_lengths, task,
-                 data_format(task, task_kwargs), None if rewards is None else np.asarray(rewards))
 
 
 def read_sd2ail_metadata(root: str | Path) -> dict | None:

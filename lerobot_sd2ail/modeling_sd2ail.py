@@ -74,7 +74,8 @@ class SD2AILPolicy(PreTrainedPolicy):
     config_class = SD2AILConfig
     name = "sd2ail"
 
-    def __init__(self, config: SD2AILConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
+    def __init__(self, config: SD2AILConfig, dataset_stats: dict | None = None,
+                 dataset_meta: LeRobotDatasetMetadata | None = None, **kwargs):
         super().__init__(config)
         config.validate_features()
         self.config = config

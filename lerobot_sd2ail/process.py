@@ -5,7 +5,7 @@
 - `--policy.tune_allocator` (default on): glibc's malloc keeps freed activations instead of returning them to the OS.
 - `--policy.checkpoint_on_signal` (default on): SIGINT/SIGTERM finish the update, write a checkpoint and exit
   (`signals.SignalCheckpointer`).
-- MUJOCO_GL is chosen by platform when the first env renders (`envs.use_headless_rendering`), not here.
+- MUJOCO_GL is chosen by platform when the first env renders (`envs.prepare_rendering`), not here.
 """
 
 from __future__ import annotations

@@ -98,7 +98,6 @@ def sample_checkpoint(
     step: int,
     batch_size: int = 1024,
     max_candidates: int | None = None,
-    progress: bool = True,
     start_frames: Tensor | None = None,
 ) -> tuple[PseudoExperts, int, int]:
     """Reverse-diffuse candidates from the checkpoint's diffusion model until `num_samples` have D > tau; from
@@ -111,7 +110,7 @@ def sample_checkpoint(
     disc = policy.discriminator
     limit = max_candidates or 100 * num_samples
     rows, confidences, candidates, admitted, passed = [], [], 0, 0, 0
-    with tqdm(total=num_samples, desc="synthesize", unit="sample", disable=not progress) as bar:
+    with tqdm(total=num_samples, desc="synthesize", unit="sample") as bar:
         while admitted < num_samples:
             if candidates >= limit:
                 raise DatasetValidationError(

@@ -18,9 +18,10 @@ from lerobot_sd2ail.cli import main
 from lerobot_sd2ail.datasets import (
     DatasetValidationError,
     Trajectories,
+    check_arrays,
+    data_format,
     load_expert_arrays,
     read_sd2ail_metadata,
-    validate_arrays,
     validate_expert_dataset,
     write_expert_dataset,
 )
@@ -209,9 +210,9 @@ def test_validate_missing_dataset_creates_nothing(tmp_path: Path):
          "action has 1 frames with NaN/inf values, the first at frame 1 of episode 1"),
     ],
 )
-def test_validate_arrays_errors(obs, actions, lengths, message):
+def test_check_arrays_errors(obs, actions, lengths, message):
     with pytest.raises(DatasetValidationError, match=message):
-        validate_arrays(obs, actions, lengths, TASK)
+        check_arrays(obs, actions, lengths, TASK, data_format(TASK), None)
 
 
 def tiny_sac_checkpoint(path: Path) -> Path:
