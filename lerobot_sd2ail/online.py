@@ -77,14 +77,15 @@ class OnlineRun:
         if online:
             collector = Collector(cfg.env_task, cfg.env_task_kwargs, seed, cfg.ignore_terminations,
                                   cfg.fallen_tail_steps)
-        signals = SignalCheckpointer(context) if context is not None and cfg.checkpoint_on_signal else None
         rng = RunRNG.seeded(seed if seed is not None else 0, device)
-        run = cls(experts, replay, pseudo, collector, signals, rng, tau_conf=cfg.tau_init)
+        run = cls(experts, replay, pseudo, collector, None, rng, tau_conf=cfg.tau_init)
         logger.info("sd2ail: %d expert trajectories (%d frames) of %s; variant: %s", len(trajectories),
                     sum(t.shape[0] for t in trajectories), cfg.env_task, cfg.variant)
         if context is not None and context.resuming:
             run.resume(context.resume_dir / STATE_DIR)
             logger.info("sd2ail: resumed buffers and env state from %s", context.resume_dir / STATE_DIR)
+        if context is not None and cfg.checkpoint_on_signal:  # after a resume that may fail: no handlers left behind
+            run.signals = SignalCheckpointer(context)
         run.log_clock = (time.perf_counter(), run.collector.env_steps if online else run.updates)  # the rate's origin
         return run
 
