@@ -34,7 +34,7 @@ from lerobot.utils.constants import HF_LEROBOT_HOME
 
 from lerobot_sd2ail import internals, synthetic
 from lerobot_sd2ail.datasets import DatasetValidationError
-from lerobot_sd2ail.errors import CheckpointError, HubError
+from lerobot_sd2ail.errors import CheckpointError, HubError, InputError
 
 if TYPE_CHECKING:
     from lerobot_sd2ail.protocols import TrainedPolicy
@@ -258,6 +258,14 @@ def push_pseudo_export(policy: TrainedPolicy, output_dir: Path) -> None:
 
 
 # ---------------------------------------------------------------- datasets
+def check_can_push(repo_id: str) -> None:
+    """Before work whose result is to be pushed: the Hub is online and a token is set (a push would fail without)."""
+    if constants.HF_HUB_OFFLINE:
+        raise InputError(f"--push-to-hub {repo_id}: HF_HUB_OFFLINE is set, so nothing can be pushed")
+    if not get_token():
+        raise InputError(f"--push-to-hub {repo_id}: no Hugging Face token (set HF_TOKEN or run `hf auth login`)")
+
+
 def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
     """Upload a local pseudo-expert LeRobotDataset (its README.md is the card) and tag LeRobot's codebase version.
 

@@ -160,6 +160,8 @@ CLI_CASES = {
         2, "error: disc_lr must be a finite number in (0, inf), got -1.0"),
     "corrupt summary": (synthesize_from_a_changed_copy("sd2ail_summary.json", lambda text: "{not json"), 2,
                         "sd2ail_summary.json is not valid JSON (Expecting property name enclosed in double quotes"),
+    "push while offline": (synthesize("--push-to-hub"), 2,  # the tests run with HF_HUB_OFFLINE=1
+                           "error: --push-to-hub test/synth: HF_HUB_OFFLINE is set, so nothing can be pushed"),
     "tau nan": (synthesize("--tau", "nan"), 2, f"{TAU}nan"),
     "tau -5": (synthesize("--tau", "-5"), 2, f"{TAU}-5"),
     "tau 0": (synthesize("--tau", "0"), 2, f"{TAU}0"),

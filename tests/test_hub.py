@@ -321,16 +321,15 @@ def test_a_dataset_in_an_unreadable_format_is_a_clear_error(hub, tmp_path, tags,
 
 
 @pytest.mark.slow
-def test_missing_token_is_a_clear_error_and_keeps_the_dataset(pushed, hub, tmp_path):
-    root = tmp_path / "kept"
+def test_synthesize_refuses_to_push_without_a_token_before_it_samples(pushed, hub, tmp_path):
+    root = tmp_path / "never"
     result = run([BIN / "lerobot-sd2ail", "synthesize", f"--policy.path={pushed[0] / 'checkpoints' / 'last'}",
                   "--num-samples", "20", "--repo-id", "user/no-token", "--root", root, "--push-to-hub"],
                  hub_env(hub, tmp_path / "hf", token=False), check=False)
-    assert result.returncode == 1
-    assert error_line(result) == ("error: cannot push dataset user/no-token: no Hugging Face token (set HF_TOKEN or "
-                                  f"run `hf auth login`); the local files at {root} are intact; retry the upload with "
-                                  f"`lerobot-sd2ail push --root {root} --repo-id user/no-token`")
-    assert len(read_pseudo_expert_dataset(root, "Hopper-v5")) == 20 and hub.repo("dataset", "user/no-token") is None
+    assert result.returncode == 2
+    assert error_line(result) == ("error: --push-to-hub user/no-token: no Hugging Face token (set HF_TOKEN or run "
+                                  "`hf auth login`)")
+    assert not root.exists() and hub.repo("dataset", "user/no-token") is None
 
 
 @pytest.mark.slow
