@@ -24,7 +24,7 @@ DISCRIMINATOR_TYPES = ("diffusion", "mlp")
 SYNTHESIS_STARTS = ("noise", "experts")
 BC_LOSSES = ("nll", "mse")
 REWARD_FORMS = ("softplus", "logit")  # r = -log(1 - D) (paper); r = log D - log(1 - D) (AIRL's form)
-COMPILE_MIN_UPDATES = 20_000  # compile_model=None compiles runs of at least this many updates
+COMPILE_MIN_STEPS = 20_000  # compile_model=None compiles runs of at least this many lerobot-train --steps
 
 # every numeric option and its range; None: the option may be unset
 MIN_INTS = {
@@ -210,7 +210,7 @@ class SD2AILConfig(PreTrainedConfig):
     tune_allocator: bool = True
     checkpoint_on_signal: bool = True
     # torch.compile the diffusion passes (confidence, training confidence, reverse sampling): true | false | None =
-    # only in runs of at least COMPILE_MIN_UPDATES updates, where the ~1 min of compilation pays for itself. Falls
+    # only in runs of at least COMPILE_MIN_STEPS --steps, where the ~1 min of compilation pays for itself. Falls
     # back to eager passes where torch.compile does not work; float results differ from eager in the last bits
     compile_model: bool | None = None
 
