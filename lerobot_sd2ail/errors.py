@@ -14,6 +14,7 @@ message alone: `error: <message>` on stderr. Every other exception is printed as
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from types import TracebackType
 
 HOOKED_LEROBOT = "0.4.4"  # the lerobot release whose CLI entry points are known to leave errors to sys.excepthook
@@ -69,11 +70,14 @@ def _hook(previous):
 def install_cli_error_hook() -> None:
     """Show the plugin's errors as one line when they end a lerobot-train / lerobot-eval run (idempotent).
 
-    Installed only for the lerobot release it was checked against (`HOOKED_LEROBOT`); the exit status stays Python's
-    for an uncaught exception, 1.
+    Installed only in LeRobot's command-line tools (a program named lerobot-* or lerobot_*: a user's own script that
+    loads the plugin keeps Python's tracebacks) and for the lerobot release it was checked against (`HOOKED_LEROBOT`);
+    the exit status stays Python's for an uncaught exception, 1.
     """
     import lerobot
 
+    if not Path(sys.argv[0] if sys.argv else "").name.startswith(("lerobot-", "lerobot_")):
+        return
     if getattr(lerobot, "__version__", None) != HOOKED_LEROBOT or getattr(sys.excepthook, "sd2ail", False):
         return
     sys.excepthook = _hook(sys.excepthook)

@@ -6,6 +6,7 @@ folder and the demo dataset, byte for byte; no output folder)."""
 import json
 import shutil
 import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -313,3 +314,17 @@ def test_errors_that_are_not_the_plugins_keep_their_traceback(hopper_demos: Path
     result = subprocess.run([str(BIN / "lerobot-train"), *args], env=ENV, capture_output=True, text=True, timeout=600)
     assert result.returncode == 1 and "Traceback" in result.stderr
     assert "Couldn't parse 'ten' into an int" in result.stderr and "\nerror: " not in result.stderr
+
+
+@pytest.mark.parametrize("program, one_line", [("my_script.py", False), ("lerobot-train", True)])
+def test_the_one_line_display_is_installed_in_lerobots_tools_only(tmp_path: Path, program: str, one_line: bool):
+    """LeRobot's plugin loader imports the alias module into any process; only a lerobot-* program gets the hook, a
+    user's own script keeps Python's traceback for the plugin's errors."""
+    script = tmp_path / program
+    script.write_text("import lerobot_policy_sd2ail\n"
+                      "from lerobot_sd2ail.errors import ConfigError\n"
+                      "raise ConfigError('a plugin error')\n")
+    result = subprocess.run([sys.executable, str(script)], env=ENV, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1
+    assert (result.stderr == "error: a plugin error\n") == one_line, result.stderr[-2000:]
+    assert ("Traceback" in result.stderr) != one_line
