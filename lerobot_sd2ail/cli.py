@@ -173,7 +173,7 @@ def run_synthesize(args: argparse.Namespace) -> int:
             raise DatasetValidationError(f"{source} records tau = {tau} ({hub.SUMMARY_FILE}), not in (0, 1): "
                                          "pass --tau")
     step = int(summary.get("step", synthetic.UNKNOWN_STEP))
-    start_frames, start_source = _start_frames(args, policy, source)
+    start_frames, start_source = _start_frames(args, policy, source, summary)
     set_seed(args.seed)
     if args.compile and not policy.discriminator.diffusion.compile_passes():
         print("torch.compile does not work on this machine: sampling with the eager passes", file=sys.stderr)
@@ -206,23 +206,43 @@ def _check_no_expert_frames(args: argparse.Namespace) -> None:
                          "sampling starts from N(0, I))")
 
 
-def _start_frames(args: argparse.Namespace, policy: Any, source: str) -> tuple[torch.Tensor | None, str]:
+def _start_frames(args: argparse.Namespace, policy: Any, source: str,
+                  summary: dict) -> tuple[torch.Tensor | None, str]:
     """(model-space expert frames the reverse chains start from, noised to step T, or None for N(0, I); how the
     chains start, for the dataset's metadata)."""
     start = args.start or policy.config.synthesis_start
     if start == "noise":
         _check_no_expert_frames(args)
         return None, "N(0, I)"
-    if args.expert_dataset is None:
-        how = "--start experts" if args.start else f"{source} was trained with synthesis_start=experts"
-        raise InputError(f"{how}: pass --expert-dataset ROOT (the expert frames to noise), or --start noise")
     from lerobot_sd2ail.datasets import validate_expert_dataset
 
-    arrays = validate_expert_dataset(args.expert_dataset, policy.config.env_task, policy.config.env_task_kwargs,
-                                     args.expert_episodes)
-    episodes = "all episodes" if args.expert_episodes is None else f"episodes {args.expert_episodes}"
+    how = "--start experts" if args.start else f"{source} was trained with synthesis_start=experts"
+    root, episodes = _expert_dataset(args, summary, how)
+    arrays = validate_expert_dataset(root, policy.config.env_task, policy.config.env_task_kwargs, episodes)
     frames = policy.model_input(arrays.observations, arrays.actions)
-    return frames, f"{len(frames)} expert frames of {args.expert_dataset} ({episodes}) noised to step T"
+    which = "all episodes" if episodes is None else f"episodes {episodes}"
+    return frames, f"{len(frames)} expert frames of {root} ({which}) noised to step T"
+
+
+def _expert_dataset(args: argparse.Namespace, summary: dict, how: str) -> tuple[Path, list[int] | None]:
+    """--expert-dataset and --expert-episodes (default all); without them the checkpoint's own expert data: its
+    recorded repo id under $HF_LEROBOT_HOME (downloaded from the Hub if absent) and its recorded episodes."""
+    if args.expert_dataset is not None:
+        return args.expert_dataset, args.expert_episodes
+    expert = summary.get("expert") or {}
+    repo_id = expert.get("repo_id")
+    if not repo_id:
+        raise InputError(f"{how}: pass --expert-dataset ROOT (the expert frames to noise), or --start noise")
+    root = HF_LEROBOT_HOME / repo_id
+    if not (root / "meta" / "info.json").is_file():
+        from lerobot_sd2ail.hub import HubError, download_dataset
+
+        try:
+            root = download_dataset(repo_id)
+        except HubError as e:
+            raise InputError(f"{how} on {repo_id}, which is not in {HF_LEROBOT_HOME} ({e}): pass --expert-dataset "
+                             "ROOT (the expert frames to noise), or --start noise") from None
+    return root, args.expert_episodes if args.expert_episodes is not None else expert.get("episodes")
 
 
 def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
@@ -236,9 +256,10 @@ def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
                         "checkpoint's mean D of its real experts, recorded in sd2ail_summary.json)")
     parser.add_argument("--start", choices=("noise", "experts"), help="x_T of the reverse chains: N(0, I), or "
                         "expert frames noised to step T (default: the checkpoint's synthesis_start)")
-    parser.add_argument("--expert-dataset", type=Path, help="expert LeRobotDataset of the task (with --start experts)")
+    parser.add_argument("--expert-dataset", type=Path, help="expert LeRobotDataset of the task, with --start experts "
+                        "(default: the checkpoint's own, $HF_LEROBOT_HOME/<its repo id>, downloaded if absent)")
     parser.add_argument("--expert-episodes", type=_non_negative_int, nargs="+",
-                        help="its episodes to start from (default: all)")
+                        help="its episodes to start from (default: all; the checkpoint's own with its own dataset)")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="torch seed of the sampling")
     parser.add_argument("--batch-size", type=_positive_int, default=1024, help="candidates per reverse-diffusion pass")
     parser.add_argument("--max-candidates", type=_positive_int, help="give up after this many (default 100 x N)")

@@ -3,6 +3,7 @@ against the task when they seed a run."""
 
 import contextlib
 import json
+import os
 import re
 from pathlib import Path
 
@@ -92,6 +93,40 @@ def test_synthesize_reports_the_admission_rate_of_the_scored_candidates(hopper_d
     recorded = json.loads((tmp_path / "s" / "meta" / "sd2ail.json").read_text())
     assert (recorded["frames"], recorded["candidates"], recorded["passed"]) == (10, 64, 64)
     assert "64 → 10 (100.0% of the candidates had D > tau)" in (tmp_path / "s" / "README.md").read_text()
+
+
+def test_without_expert_dataset_synthesize_starts_from_the_checkpoints_own_expert_data(tmp_path):
+    """The bundled checkpoint records its expert data (local/hopper_expert, episode 0): found under $HF_LEROBOT_HOME,
+    its chains start from those frames, as with --expert-dataset and --expert-episodes given; absent (and the Hub
+    offline), a one-line error names it."""
+    import shutil
+    import subprocess
+    import sys
+
+    bundled = Path(__file__).parent.parent / "data"
+    home = tmp_path / "home"
+    env = {**os.environ, "HF_LEROBOT_HOME": str(home), "HF_HUB_OFFLINE": "1"}
+
+    def synthesize(name: str, *extra: str) -> subprocess.CompletedProcess:
+        argv = [str(Path(sys.executable).parent / "lerobot-sd2ail"), "synthesize", "--policy.path",
+                str(bundled / "sd2ail" / "hopper"), "--num-samples", "50", "--batch-size", "64", "--repo-id",
+                f"local/{name}", "--root", str(tmp_path / name), *extra]
+        return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+
+    absent = synthesize("absent")
+    assert absent.returncode == 2 and not (tmp_path / "absent").exists()
+    assert absent.stderr == (f"error: {bundled / 'sd2ail' / 'hopper'} was trained with synthesis_start=experts on "
+                             f"local/hopper_expert, which is not in {home} (cannot download dataset "
+                             "local/hopper_expert: HF_HUB_OFFLINE is set): pass --expert-dataset ROOT (the expert "
+                             "frames to noise), or --start noise\n")
+    shutil.copytree(bundled / "hopper_expert", home / "local" / "hopper_expert")
+    assert synthesize("own").returncode == 0
+    given = synthesize("given", "--expert-dataset", str(bundled / "hopper_expert"), "--expert-episodes", "0")
+    assert given.returncode == 0, given.stderr[-2000:]
+    start = json.loads((tmp_path / "own" / "meta" / "sd2ail.json").read_text())["start"]
+    assert start == f"1000 expert frames of {home / 'local' / 'hopper_expert'} (episodes [0]) noised to step T"
+    own, explicit = (read_pseudo_expert_dataset(tmp_path / name, "Hopper-v5") for name in ("own", "given"))
+    assert np.array_equal(own.observations, explicit.observations) and np.array_equal(own.actions, explicit.actions)
 
 
 def test_synthesize_starts_where_the_checkpoint_was_trained_to_start(hopper_demos, tmp_path, capsys):
