@@ -176,8 +176,9 @@ class SD2AILConfig(PreTrainedConfig):
     # code: 256 // n_traj from each; the paper's text says k = 64); pseudo-experts: pseudo_to_real_ratio x this
     zeta: float = 0.7  # P(i) = p_i^zeta / sum_k p_k^zeta
     eta_start: float = 0.4  # w_i = (N P(i))^-eta / max_j w_j, eta annealed linearly ...
-    eta_end: float = 1.0  # ... to eta_end over the run
-    eta_anneal_steps: int | None = None  # updates over which eta anneals (default: lerobot-train --steps)
+    eta_end: float = 1.0  # ... to eta_end at eta_anneal_steps updates
+    # default: lerobot-train --steps, which count the warm-up too: a run ends just short of eta_end (0.98 at 150k)
+    eta_anneal_steps: int | None = None
     priority_eps: float = 0.01  # p_i = min(|1 - D_i| + eps, 1)
 
     # --- SAC learner ---

@@ -303,7 +303,8 @@ class SD2AILPolicy(PreTrainedPolicy):
             run.last_expert_batch = None
 
     def eta(self) -> float:
-        """PEDR importance exponent, annealed linearly from eta_start to eta_end over the run."""
+        """PEDR importance exponent, linear in the updates from eta_start to eta_end at eta_anneal_steps updates
+        (default: --steps, which count the warm-up too, so a run ends just short of eta_end)."""
         cfg, ctx, run = self.config, self.train_context, self.online_run
         horizon = cfg.eta_anneal_steps or (ctx.steps if ctx else None) or 1_000_000
         frac = min(1.0, run.updates / max(horizon, 1)) if run else 0.0
