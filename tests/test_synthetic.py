@@ -206,3 +206,32 @@ def test_a_policy_path_that_is_no_checkpoint_is_bad_input_not_a_hub_failure(tmp_
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         f"error: --policy.path {tmp_path / 'empty'} has no config.json (pass a pretrained_model folder)")
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_the_synthesis_benchmark_measures_the_checkpoints_own_start(tmp_path):
+    """benchmarks/bench_synthesize.py on the bundled checkpoint (noised-expert start): it needs the expert frames,
+    and its record's rates are candidates x admission over the measured seconds."""
+    import subprocess
+    import sys
+
+    repo = Path(__file__).parent.parent
+    script = [sys.executable, str(repo / "benchmarks" / "bench_synthesize.py"), "--policy.path", "data/sd2ail/hopper",
+              "--candidates", "2048", "--num-samples", "100", "--out", str(tmp_path / "synthesize.json")]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    refused = subprocess.run(script, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 1 and refused.stderr.endswith(
+        "data/sd2ail/hopper was trained with synthesis_start=experts: pass --expert-dataset ROOT (the frames to "
+        "noise)\n"), refused.stderr[-2000:]
+    done = subprocess.run([*script, "--expert-dataset", "data/hopper_expert", "--expert-episodes", "0"], cwd=repo,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads((tmp_path / "synthesize.json").read_text())
+    assert report["start"] == "experts: data/hopper_expert --expert-episodes 0" and report["checkpoint_step"] == 40000
+    assert report["machine"]["cpu"] and re.fullmatch(r"\d{4}-\d{2}-\d{2}", report["date"])
+    for rate in [*report["sampling"], report["sampling_2_threads"]]:
+        assert rate["candidates"] >= 2048 and 0.2 < rate["admission_rate"] < 1.0  # the bundle admits ~2/3
+        assert rate["candidates_per_min"] == pytest.approx(rate["candidates"] / rate["seconds"] * 60)
+        assert rate["admitted_per_min"] == pytest.approx(rate["candidates_per_min"] * rate["admission_rate"])
+    assert "--expert-dataset data/hopper_expert --expert-episodes 0" in report["end_to_end"]["command"]
+    assert "wrote 100 pseudo-experts" in report["end_to_end"]["report"]
