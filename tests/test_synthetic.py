@@ -95,6 +95,7 @@ def test_synthesize_reports_the_admission_rate_of_the_scored_candidates(hopper_d
     assert "64 → 10 (100.0% of the candidates had D > tau)" in (tmp_path / "s" / "README.md").read_text()
 
 
+@pytest.mark.slow
 def test_without_expert_dataset_synthesize_starts_from_the_checkpoints_own_expert_data(tmp_path):
     """The bundled checkpoint records its expert data (local/hopper_expert, episode 0): found under $HF_LEROBOT_HOME,
     its chains start from those frames, as with --expert-dataset and --expert-episodes given; absent (and the Hub
