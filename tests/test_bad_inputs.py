@@ -316,6 +316,7 @@ def test_errors_that_are_not_the_plugins_keep_their_traceback(hopper_demos: Path
     assert "Couldn't parse 'ten' into an int" in result.stderr and "\nerror: " not in result.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("program, one_line", [("my_script.py", False), ("lerobot-train", True)])
 def test_the_one_line_display_is_installed_in_lerobots_tools_only(tmp_path: Path, program: str, one_line: bool):
     """LeRobot's plugin loader imports the alias module into any process; only a lerobot-* program gets the hook, a
