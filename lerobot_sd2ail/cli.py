@@ -157,7 +157,7 @@ def run_synthesize(args: argparse.Namespace) -> int:
     root = _output_root(args)
     check_new_root(root)
     if args.push_to_hub:  # before the sampling, not after it
-        hub.check_can_push(args.repo_id)
+        hub.check_can_push(f"--push-to-hub {args.repo_id}")
     if args.start == "noise":  # before the checkpoint is loaded (or downloaded)
         _check_no_expert_frames(args)
     torch.set_num_threads(args.threads)

@@ -258,12 +258,12 @@ def push_pseudo_export(policy: TrainedPolicy, output_dir: Path) -> None:
 
 
 # ---------------------------------------------------------------- datasets
-def check_can_push(repo_id: str) -> None:
-    """Before work whose result is to be pushed: the Hub is online and a token is set (a push would fail without)."""
+def check_can_push(what: str) -> None:
+    """Before work whose result is to be pushed (`what` names the option): the Hub is online and a token is set."""
     if constants.HF_HUB_OFFLINE:
-        raise InputError(f"--push-to-hub {repo_id}: HF_HUB_OFFLINE is set, so nothing can be pushed")
+        raise InputError(f"{what}: HF_HUB_OFFLINE is set, so nothing can be pushed")
     if not get_token():
-        raise InputError(f"--push-to-hub {repo_id}: no Hugging Face token (set HF_TOKEN or run `hf auth login`)")
+        raise InputError(f"{what}: no Hugging Face token (set HF_TOKEN or run `hf auth login`)")
 
 
 def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:

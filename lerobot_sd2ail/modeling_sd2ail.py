@@ -28,6 +28,7 @@ from lerobot_sd2ail.diffusion import native_bf16
 from lerobot_sd2ail.discriminator import discriminator_loss, gradient_penalty, make_discriminator, surrogate_reward
 from lerobot_sd2ail.errors import CheckpointError
 from lerobot_sd2ail.hub import (
+    check_can_push,
     hub_errors,
     load_pseudo_seed,
     push_pseudo_export,
@@ -84,6 +85,8 @@ class SD2AILPolicy(PreTrainedPolicy):
         self.online_run: OnlineRun | None = None  # built at the first update inside lerobot-train
         if self._resuming:  # before the experts and the env are loaded
             check_state_files(self.train_context.resume_dir / STATE_DIR)
+        if self.train_context is not None and config.push_to_hub:  # not after the training
+            check_can_push(f"--policy.repo_id={config.repo_id} pushes the model at the end of training")
         if dataset_meta is not None:
             resolve_task(config, self.train_context, dataset_meta)
         self._experts = self._load_experts() if dataset_meta is not None else None  # validated before training

@@ -235,6 +235,9 @@ TRAIN_CASES = {
                                "--policy.env_task_kwargs={{'terminate_when_unhealthy': False}} contradicts "
                                "--env.task_kwargs={{}}, the env lerobot-train evaluates on: set --env.task_kwargs "
                                "alone"),
+    "push while offline": (demos("--policy.repo_id=user/sd2ail-hopper", "--policy.push_to_hub=true"),
+                           "--policy.repo_id=user/sd2ail-hopper pushes the model at the end of training: "
+                           "HF_HUB_OFFLINE is set, so nothing can be pushed"),
     "no update after warm-up": (demos("--steps=40"), "--steps=40 gives 40 env steps, not more than the 50 random "
                                                      "warm-up steps: no update would happen (lower "
                                                      "--policy.warmup_steps)"),
