@@ -208,12 +208,15 @@ def check_arrays(
 def read_sd2ail_metadata(root: str | Path) -> dict | None:
     """The `meta/sd2ail.json` of the dataset at `root`, or None if it has none."""
     path = Path(root) / METADATA_PATH
-    if not path.is_file():
-        return None
+    return read_json(path, DatasetValidationError) if path.is_file() else None
+
+
+def read_json(path: Path, error: type[InputError]) -> Any:
+    """The JSON document in `path`; `error`, naming the file, if it is not valid JSON."""
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DatasetValidationError(f"{path} is not valid JSON ({e})") from None
+        raise error(f"{path} is not valid JSON ({e})") from None
 
 
 def check_new_root(root: Path) -> None:

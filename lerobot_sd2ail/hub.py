@@ -33,7 +33,7 @@ from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
 from lerobot.utils.constants import HF_LEROBOT_HOME
 
 from lerobot_sd2ail import internals, synthetic
-from lerobot_sd2ail.datasets import DatasetValidationError
+from lerobot_sd2ail.datasets import DatasetValidationError, read_json
 from lerobot_sd2ail.errors import CheckpointError, HubError, InputError
 
 if TYPE_CHECKING:
@@ -107,12 +107,7 @@ def checkpoint_dir(spec: str) -> tuple[Path, str]:
 def read_summary(directory: Path) -> dict[str, Any]:
     """The checkpoint summary written by `write_checkpoint_extras` ({} for checkpoints without one)."""
     path = directory / SUMMARY_FILE
-    if not path.is_file():
-        return {}
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{path} is not valid JSON ({e})") from None
+    return read_json(path, CheckpointError) if path.is_file() else {}
 
 
 @torch.no_grad()
