@@ -169,7 +169,7 @@ def count_flops(root: Path, warmup: int, **overrides) -> float:
 
 def breakdown(root: Path, warmup: int, updates: int, **overrides) -> dict[str, float]:
     """ms per step of each part of an update, timed in-process with the policy's own methods (eager passes)."""
-    import lerobot_sd2ail.modeling_sd2ail as modeling
+    import lerobot_sd2ail.learner as learner
 
     policy, optimizer = in_process_policy(root, warmup, **overrides)
     totals: dict[str, float] = defaultdict(float)
@@ -191,9 +191,9 @@ def breakdown(root: Path, warmup: int, updates: int, **overrides) -> dict[str, f
     timed_method(policy.sac, "critic_loss", "critic loss")
     timed_method(policy.sac, "actor_and_temperature_loss", "actor + temperature loss")
     if policy.discriminator is not None:
-        timed_method(policy, "_discriminator_loss", "discriminator loss (incl. PEDR sampling)")
+        timed_method(policy.learner, "discriminator_loss", "discriminator loss (incl. PEDR sampling)")
         timed_method(policy.discriminator, "confidence", "all-T confidence passes (reward and filter)")
-        timed_method(modeling, "synthesize", "pseudo-expert synthesis (incl. filter)")
+        timed_method(learner, "synthesize", "pseudo-expert synthesis (incl. filter)")
     start = time.perf_counter()
     for _ in range(updates):
         one_step(policy, optimizer)

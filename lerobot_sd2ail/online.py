@@ -1,7 +1,7 @@
 """The online run inside lerobot-train: buffers, the env, admission of pseudo-experts, logging and resume state.
 
-The policy (`modeling_sd2ail.py`) computes the losses of one update from what the run samples; the run owns
-everything else a training process keeps between updates. `hub.py` and `synthetic.py` read a run through its public
+The learner (`learner.py`) computes the losses of one update from what the run samples; the run owns everything
+else a training process keeps between updates. `hub.py` and `synthetic.py` read a run through its public
 methods (`expert_frames`, `pseudo_contents`, `summary`).
 """
 

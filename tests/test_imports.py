@@ -66,15 +66,16 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-# Each module's layer: a module imports from its own layer or lower ones only. lerobot enters through the policy's
-# hooks (forward, update, save, push), so the LeRobot policy class assembles training and IO, which see it through
-# `protocols.TrainedPolicy` only.
+# Each module's layer: a module imports from its own layer or lower ones only. The model (networks, spaces, acting)
+# sits below training; lerobot enters through the policy's hooks (forward, update, save, push), so the LeRobot policy
+# class on top connects the model to training and IO, which see it through `protocols.TrainedPolicy` only.
 LAYERS = {
     "base": ["errors", "internals", "compilation", "process"],
     "algorithm": ["analysis", "diffusion", "discriminator", "pseudo_experts", "pedr", "sac", "replay"],
     "tasks and data": ["envs", "datasets"],
     "LeRobot config": ["configuration_sd2ail", "processor_sd2ail", "preflight"],
-    "training": ["context", "collector", "run_metrics", "run_state", "signals", "online"],
+    "model": ["model"],
+    "training": ["context", "collector", "run_metrics", "run_state", "signals", "online", "learner"],
     "IO": ["protocols", "synthetic", "hub", "recording", "converters"],
     "LeRobot policy": ["modeling_sd2ail", ""],
     "tools": ["train_args", "cli", "bench", "bench_report"],

@@ -143,7 +143,7 @@ def test_gradient_isolation(hopper_demos):
     train_steps(policy, 25)  # past warm-up: builds buffers
     policy.zero_grad(set_to_none=True)
     metrics: dict = {}
-    loss_d = policy._discriminator_loss(policy.online_run, torch.cat([obs, act], -1), metrics)
+    loss_d = policy.learner.discriminator_loss(torch.cat([obs, act], -1), metrics)
     loss_d.backward()
     assert all(g is None for g in grads(sac))
     assert all(g is not None for g in grads(policy.discriminator))

@@ -68,7 +68,7 @@ def test_eta_anneals_linearly_from_eta_start_to_eta_end(hopper_demos):
     expected = [0.2 + 0.8 * min(1.0, k / 6) for k in range(11)]  # updates 0..10 after 20 warm-up steps
     assert reported == pytest.approx(expected) and expert_etas == pytest.approx(expected)
     assert pseudo_etas == pytest.approx(expected[1:])  # the pseudo buffer is empty at the first update
-    assert policy.eta() == 1.0
+    assert policy.learner.eta() == 1.0
 
 
 def test_the_discriminator_and_synthesis_run_every_disc_updates_every_updates(hopper_demos):
@@ -218,11 +218,11 @@ def test_the_bc_term_raises_the_actors_likelihood_of_expert_actions_and_anneals_
         torch.manual_seed(0)
         policy = make(hopper_demos, bc_weight=weight, bc_anneal_steps=60)
         trainer = Trainer(policy)
-        logged[weight] = [(policy.bc_coefficient(), trainer.step()) for _ in range(120)]  # 101 updates
+        logged[weight] = [trainer.step() for _ in range(120)]  # 101 updates
         likelihood[weight] = expert_log_likelihood(policy)
     assert likelihood[5.0] > likelihood[0.0] + 0.5, likelihood
-    assert all("loss_bc" not in metrics for _, metrics in logged[0.0])
-    updates = [(lam, "loss_bc" in m) for lam, m in logged[5.0][19:]]  # the 20th env step makes the first update
+    assert all("loss_bc" not in metrics for metrics in logged[0.0])
+    updates = [(m.get("bc_weight"), "loss_bc" in m) for m in logged[5.0][19:]]  # the 20th env step: 1st update
     assert [lam for lam, _ in updates[:3]] == pytest.approx([5.0, 5.0 * 59 / 60, 5.0 * 58 / 60])
     assert all(has for lam, has in updates[:60]) and not any(has for _, has in updates[60:])
 
