@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Any
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
@@ -102,10 +102,27 @@ class TwinCritic(nn.Module):
         return x.squeeze(-1)
 
 
+class SACSettings(Protocol):
+    """The SAC fields of a config (SD2AILConfig has them all)."""
+
+    actor_hidden_dims: list[int]
+    critic_hidden_dims: list[int]
+    critic_layer_norm: bool
+    log_std_min: float
+    log_std_max: float
+    init_temperature: float
+    target_entropy_scale: float
+    discount: float
+    entropy_backup: bool
+    polyak_tau: float
+    actor_mean_reg: float
+    actor_log_std_reg: float
+
+
 class SAC(nn.Module):
     """Actor, twin critics (+ Polyak target), log-temperature; losses read like Haarnoja et al. (2018)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, config: Any):  # SD2AILConfig's SAC fields
+    def __init__(self, obs_dim: int, action_dim: int, config: SACSettings):
         super().__init__()
         self.actor = TanhGaussianActor(
             obs_dim, action_dim, config.actor_hidden_dims, config.log_std_min, config.log_std_max
