@@ -104,14 +104,15 @@ class Learner:
         return loss
 
     def after_step(self) -> None:
-        """After the optimizer step: Polyak targets, then pseudo-experts from the updated model."""
+        """After the optimizer step: Polyak targets, then pseudo-experts from the updated model (on the run's RNG)."""
         model, run, cfg = self.model, self.run, self.model.config
         if not run.did_update:
             return
         model.sac.update_target()
         if cfg.uses_pseudo_experts and run.last_expert_batch is not None:
-            syn = synthesize(model.discriminator, cfg.num_generated_per_update, run.last_expert_batch, run.tau_conf,
-                             cfg.synthesis_start)
+            with run.own_rng():
+                syn = synthesize(model.discriminator, cfg.num_generated_per_update, run.last_expert_batch,
+                                 run.tau_conf, cfg.synthesis_start)
             run.admit(syn, run.collector.env_steps // cfg.env_steps_per_update)
             run.last_expert_batch = None
 

@@ -43,9 +43,6 @@ DEFAULT_ETA_HORIZON = 1_000_000  # updates, for an update outside lerobot-train 
 class SD2AILPolicy(SD2AILModel):
     """SD2AIL (Li et al., 2025): adversarial imitation with a diffusion discriminator, pseudo-experts and PEDR."""
 
-    config_class = SD2AILConfig
-    name = "sd2ail"
-
     def __init__(self, config: SD2AILConfig, dataset_stats: dict | None = None,
                  dataset_meta: LeRobotDatasetMetadata | None = None, **kwargs):
         config.validate_features()
@@ -100,10 +97,9 @@ class SD2AILPolicy(SD2AILModel):
         return loss, metrics
 
     def update(self) -> None:
-        """After lerobot-train's optimizer step: Polyak targets, then pseudo-experts from the updated model."""
+        """lerobot-train's hook after its optimizer step: `Learner.after_step`."""
         if self.learner is not None:
-            with self.online_run.own_rng():
-                self.learner.after_step()
+            self.learner.after_step()
 
     # ---------------------------------------------------------------- training: start, save, push
     def _start_run(self) -> OnlineRun:
