@@ -16,6 +16,7 @@ from lerobot_sd2ail.datasets import (
     check_new_root,
     data_format,
     out_of_bounds,
+    read_json,
     write_expert_dataset,
 )
 from lerobot_sd2ail.envs import TaskKwargs
@@ -66,7 +67,9 @@ def read_d4rl(path: Path) -> Trajectories:
 def read_minari(folder: Path) -> tuple[Trajectories, dict[str, Any]]:
     """A Minari HDF5 dataset folder (`data/main_data.hdf5` with `episode_<id>` groups) and its metadata.json ids."""
     metadata_files = [p for p in (folder / "data" / "metadata.json", folder / "metadata.json") if p.is_file()]
-    metadata = json.loads(metadata_files[0].read_text()) if metadata_files else {}
+    metadata = read_json(metadata_files[0], DatasetValidationError) if metadata_files else {}
+    if not isinstance(metadata, dict):
+        raise DatasetValidationError(f"{metadata_files[0]} is not a JSON object")
     if metadata.get("data_format", "hdf5") != "hdf5":
         raise DatasetValidationError(f"{folder} is in Minari's '{metadata['data_format']}' format; only hdf5 is read")
     path = folder / "data" / "main_data.hdf5"
@@ -86,14 +89,24 @@ def read_minari(folder: Path) -> tuple[Trajectories, dict[str, Any]]:
             episodes.append(_per_step(where, arrays, MINARI_KEYS[2:]))
     if not episodes:
         raise DatasetValidationError(f"{path} has no episode_<id> groups")
-    env_spec = metadata.get("env_spec")
-    info = {"dataset_id": metadata.get("dataset_id"), "env_id": json.loads(env_spec).get("id") if env_spec else None}
+    info = {"dataset_id": metadata.get("dataset_id"), "env_id": _env_id(metadata.get("env_spec"), metadata_files)}
     columns = {key: np.concatenate([episode[key] for episode in episodes]) for key in MINARI_KEYS}
     data = Trajectories(
         columns["observations"], columns["actions"], columns["rewards"], columns["terminations"].astype(bool),
         columns["truncations"].astype(bool), np.asarray([len(e["actions"]) for e in episodes], dtype=np.int64),
     )
     return _close_open_episodes(data), info
+
+
+def _env_id(env_spec: Any, metadata_files: list[Path]) -> str | None:
+    """The env id in Minari's `env_spec` (a JSON string of gymnasium's EnvSpec), None when there is none."""
+    if not env_spec:
+        return None
+    try:
+        spec = json.loads(env_spec)
+        return spec.get("id")
+    except (json.JSONDecodeError, TypeError, AttributeError) as e:
+        raise DatasetValidationError(f"{metadata_files[0]}: env_spec is not a JSON object ({e})") from None
 
 
 def convert_dataset(
@@ -110,6 +123,7 @@ def convert_dataset(
     Actions outside the task's bounds are an error, or with `clip_actions` clipped to them (the count is recorded)."""
     source = Path(source)
     check_new_root(Path(root))
+    data_format(task, task_kwargs)  # an unknown task or bad kwargs: before the source is read
     if not source.exists():
         raise DatasetValidationError(f"source {source} does not exist")
     try:
@@ -136,4 +150,4 @@ def convert_dataset(
         "keep_best": keep_best,
         "clipped_action_frames": clipped,
     }
-    return write_expert_dataset(data, repo_id, root, task, task_kwargs, provenance)
+    return write_expert_dataset(data, repo_id, root, task, task_kwargs, provenance, episode_ids=kept)

@@ -238,17 +238,20 @@ def write_expert_dataset(
     task: str,
     task_kwargs: TaskKwargs | None = None,
     provenance: dict[str, Any] | None = None,
+    episode_ids: Sequence[int] | None = None,
 ) -> Path:
     """Validate `data` for `task`, then write it as a new LeRobotDataset at `root` with `meta/sd2ail.json`.
 
-    `provenance` (source, seed, ...) is stored in the metadata file. If writing fails, the folders this call
-    created are removed.
+    `provenance` (source, seed, ...) is stored in the metadata file; `episode_ids` number the episodes in error
+    messages (their index in a source they were selected from; default 0, 1, ...). If writing fails, the folders
+    this call created are removed.
     """
     root = Path(root)
     check_new_root(root)
     spaces = data_format(task, task_kwargs)
     obs_dim, act_dim, fps = spaces.obs_dim, spaces.act_dim, spaces.fps
-    check_arrays(data.observations, data.actions, data.lengths, task, spaces, data.rewards)
+    ids = None if episode_ids is None else np.asarray(episode_ids, dtype=np.int64)
+    check_arrays(data.observations, data.actions, data.lengths, task, spaces, data.rewards, ids)
     frames = len(data.observations)
     for name, flags in ((DONE, data.terminated), (TRUNCATED, data.truncated)):
         if np.shape(flags) not in ((frames,), (frames, 1)):

@@ -98,6 +98,23 @@ def worst_action() -> str:
             "(--clip-actions clips them to the bounds)")
 
 
+def minari_with_metadata(tmp: Path, metadata_text: str) -> list[str]:
+    source = write_minari(tmp / "minari", [minari_episode(3, 0), minari_episode(4, 1)])
+    (source / "data" / "metadata.json").write_text(metadata_text)
+    return ["convert", "--source", str(source), *out(tmp)]
+
+
+def best_episode_out_of_bounds(arrays: dict) -> None:
+    """Episode 2 (frames 15-24) earns the most and has action[0] = 5 at its frame 5."""
+    arrays["rewards"][15:25] += 10.0
+    arrays["actions"][20, 0] = 5.0
+
+
+def not_hdf5(tmp: Path) -> list[str]:
+    (tmp / "notes.txt").write_text("mine")
+    return ["convert", "--source", str(tmp / "notes.txt"), *out(tmp), "--task", "Hopperr-v5"]
+
+
 def one_frame_first_episode(arrays: dict) -> None:
     arrays["terminals"][0] = True
 
@@ -130,6 +147,15 @@ CLI_CASES = {
                      "error: unknown task 'Hopperr-v5': not a registered Gymnasium environment"),
     "bad task kwargs": (lambda tmp: [*d4rl(tmp), "--task-kwargs", '{"bogus": 1}'], 2,
                         "error: Hopper-v5 does not accept task kwargs {'bogus': 1}"),
+    "unknown task, before the source is read": (not_hdf5, 2,
+                                                "error: unknown task 'Hopperr-v5': not a registered Gymnasium"),
+    "minari metadata not JSON": (lambda tmp: minari_with_metadata(tmp, "{bad"), 2,
+                                 "metadata.json is not valid JSON (Expecting property name enclosed in double quotes"),
+    "minari env_spec not JSON": (lambda tmp: minari_with_metadata(tmp, json.dumps({"env_spec": "{bad"})), 2,
+                                 "metadata.json: env_spec is not a JSON object (Expecting property name"),
+    "keep-best names the source episode": (
+        lambda tmp: [*d4rl(tmp, best_episode_out_of_bounds), "--keep-best", "1"], 2,
+        "the worst at frame 5 of episode 2: action[0] = 5, bounds [-1, 1]"),
     "keep too many": (lambda tmp: [*d4rl(tmp), "--keep-best", "4"], 2, "error: --keep-best 4 but"),
     "keep none": (lambda tmp: [*d4rl(tmp), "--keep-best", "0"], 2,
                   "argument --keep-best: must be an integer >= 1, got 0"),
