@@ -22,6 +22,7 @@ from lerobot_sd2ail.bench import TASKS, VARIANTS, Run, plan
 from lerobot_sd2ail.bench_report import require_matplotlib, write_report
 from lerobot_sd2ail.converters import convert_dataset
 from lerobot_sd2ail.datasets import (
+    MIN_EPISODE_FRAMES,
     ActionBoundsError,
     DatasetValidationError,
     check_new_root,
@@ -59,6 +60,11 @@ def _positive_int(text: str) -> int:
 
 def _non_negative_int(text: str) -> int:
     return _integer(text, 0)
+
+
+def _episode_limit(text: str) -> int:
+    """A time limit that leaves room for an expert episode's fewest frames."""
+    return _integer(text, MIN_EPISODE_FRAMES)
 
 
 def _threshold(text: str) -> float:
@@ -106,7 +112,7 @@ def add_record(subparsers: argparse._SubParsersAction) -> None:
                         help="LeRobot checkpoint folder or module:function (obs -> action)")
     parser.add_argument("--episodes", type=_positive_int, required=True, help="number of episodes to record")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="episode i is reset with seed + i")
-    parser.add_argument("--max-steps", type=_positive_int, help="episode time limit (default: the task's)")
+    parser.add_argument("--max-steps", type=_episode_limit, help="episode time limit (default: the task's)")
     parser.add_argument("--deterministic", action="store_true", help="pass deterministic=True to the policy")
     parser.add_argument("--clip-actions", action="store_true",
                         help="clip actions outside the task's bounds to them (default: such an action is an error)")

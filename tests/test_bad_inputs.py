@@ -179,6 +179,8 @@ CLI_CASES = {
     "text episodes": (lambda tmp: ["record", "--policy.path", POLICY, "--episodes", "two", *out(tmp)], 2,
                       "argument --episodes: must be an integer >= 1, got 'two'"),
     "negative seed": (record(POLICY, "--seed", "-1"), 2, "argument --seed: must be an integer >= 0, got -1"),
+    "1-step time limit": (record(POLICY, "--max-steps", "1"), 2,
+                          "argument --max-steps: must be an integer >= 2, got 1"),
     "bench negative seed": (lambda tmp: ["bench", "--out", str(tmp / "out"), "--seeds", "0", "-1"], 2,
                             "argument --seeds: must be an integer >= 0, got -1"),
     # synthesize
