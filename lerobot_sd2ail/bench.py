@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import functools
+import hashlib
 import json
 import os
 import platform
@@ -26,12 +27,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_sd2ail import internals
-from lerobot_sd2ail.datasets import METADATA_PATH, read_sd2ail_metadata
-from lerobot_sd2ail.errors import InputError
+from lerobot_sd2ail.bench_inputs import (
+    RESULTS_FILE,
+    TASKS,
+    Archive,
+    BenchError,
+    Expert,
+    dataset_roots,
+    load_archive,
+    load_expert,
+)
+from lerobot_sd2ail.datasets import read_json
 from lerobot_sd2ail.process import libc
 from lerobot_sd2ail.train_args import check_train_args
 
-TASKS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5", "ant": "Ant-v5"}
 VARIANTS: dict[str, tuple[str, list[str]]] = {  # name -> (table label, lerobot-train switches)
     "sd2ail": ("SD2AIL", []),
     "diffail": ("DiffAIL", ["--policy.use_pseudo_experts=false", "--policy.use_pedr=false"]),
@@ -43,10 +52,9 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {  # name -> (table label, lerobot-
 DIFFUSION_VARIANTS = ("sd2ail", "diffail", "pseudo-only", "pedr-only")  # the T axis applies to these only
 OWN_FLAGS = ("--config_path", "--resume", "--output_dir", "--steps", "--eval_freq", "--save_freq", "--seed",
              "--dataset.")  # lerobot-train options the bench sets itself
-RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE, RESULTS_FILE = "run.json", "train.log", "train", ".lock", "results.json"
+RUN_FILE, LOG_FILE, TRAIN_DIR, LOCK_FILE = "run.json", "train.log", "train", ".lock"
 RESUME_CONFIG = f"checkpoints/last/{internals.PRETRAINED_MODEL_DIR}/train_config.json"
 PATH_FLAGS = ("--config_path=", "--dataset.root=", "--output_dir=")  # machine-dependent: left out of a record's args
-RECORD_KEYS = ("key", "status", "steps", "eval_freq")  # what a kept run record needs
 POLL_S = 0.5
 
 
@@ -70,10 +78,6 @@ def relative(path: Path | str, start: Path | None = None) -> str:
     return os.path.relpath(Path(path).resolve(), (start or Path.cwd()).resolve())
 
 
-class BenchError(InputError):
-    """A bad bench input (task, dataset, variant, arguments); `lerobot-sd2ail` prints it as one line, exit 2."""
-
-
 @dataclass(frozen=True)
 class Run:
     task: str
@@ -91,46 +95,6 @@ class Run:
     def label(self) -> str:
         t = f" (T={self.diffusion_steps})" if self.diffusion_steps is not None else ""
         return VARIANTS[self.variant][0] + t
-
-
-@dataclass
-class Expert:
-    root: Path
-    repo_id: str
-    episodes: int
-    returns: list[float]
-
-    @property
-    def mean_return(self) -> float:
-        return sum(self.returns) / len(self.returns)
-
-
-def load_expert(task: str, root: Path, trajectories: int) -> Expert:
-    """Check that `root` is a recorded expert dataset of `task` with >= `trajectories` episodes and their returns."""
-    info_path, meta_path = root / "meta" / "info.json", root / METADATA_PATH
-    if not info_path.is_file():
-        raise BenchError(f"no LeRobotDataset at {root} (task '{task}'): missing meta/info.json")
-    if not meta_path.is_file():
-        raise BenchError(f"dataset {root} has no {METADATA_PATH} (record it with `lerobot-sd2ail record`)")
-    meta = read_sd2ail_metadata(root)
-    if meta.get("task") != TASKS[task]:
-        raise BenchError(f"dataset {root} is of {meta.get('task')}, not {TASKS[task]} (task '{task}')")
-    returns = meta.get("episode_returns") or []
-    episodes = int(json.loads(info_path.read_text())["total_episodes"])
-    if len(returns) != episodes:
-        raise BenchError(f"dataset {root} records {len(returns)} episode returns for {episodes} episodes")
-    if episodes < trajectories:
-        raise BenchError(f"dataset {root} has {episodes} episodes, fewer than the {trajectories} trajectories "
-                         "asked for")
-    return Expert(root, f"local/{root.name}", episodes, [float(r) for r in returns])
-
-
-@dataclass
-class Archive:
-    """The last results.json of `--out`: its run records by key and the tasks it reported them against."""
-
-    runs: dict[str, dict] = field(default_factory=dict)
-    tasks: dict[str, dict] = field(default_factory=dict)
 
 
 @dataclass
@@ -174,16 +138,34 @@ class Bench:
         for run in {(r.task, r.variant, r.diffusion_steps): r for r in reversed(self.runs)}.values():
             check_train_args(self.command(run)[1:])
 
-    def record(self, run: Run) -> dict:
-        path = self.run_dir(run) / RUN_FILE
-        return json.loads(path.read_text()) if path.is_file() else {}
+    def inputs(self, run: Run) -> dict[str, str]:
+        """sha256 digests of what a run's arguments name but do not hold: the preset file, the expert returns."""
+        returns = json.dumps(self.experts[run.task].returns).encode()
+        return {"preset_sha256": hashlib.sha256(self.presets[run.task].read_bytes()).hexdigest(),
+                "expert_returns_sha256": hashlib.sha256(returns).hexdigest()}
 
-    def archived(self, run: Run) -> dict | None:
-        """The run's record in the last results.json if nothing of its folder is left; one made with other arguments
-        is an error (a record without `args`, from an older report, is checked on its schedule only)."""
-        record, folder = self.archive.runs.get(run.key), self.run_dir(run)
-        if record is None or any((folder / name).exists() for name in (RUN_FILE, LOG_FILE, TRAIN_DIR)):
-            return None
+    def record(self, run: Run) -> dict:
+        """The run's run.json ({} if there is none)."""
+        path = self.run_dir(run) / RUN_FILE
+        return read_json(path, BenchError) if path.is_file() else {}
+
+    def check_record(self, run: Run, record: dict) -> None:
+        """The run's run.json against the plan: the same lerobot-train arguments (its path may differ) and preset
+        and expert returns; a checkpoint whose run.json records no arguments is an error."""
+        folder = self.run_dir(run)
+        if record.get("argv") is None:
+            if (folder / TRAIN_DIR / RESUME_CONFIG).is_file():
+                raise BenchError(f"run {run.key} has a checkpoint in {folder / TRAIN_DIR} but {folder / RUN_FILE} "
+                                 f"records no arguments; remove {folder} to start it again, or use another --out")
+            return
+        if record["argv"][1:] != self.command(run)[1:]:
+            raise BenchError(f"run {run.key} in {self.out} was started with other arguments "
+                             f"({shlex.join(record['argv'][1:])}); use another --out")
+        self._check_inputs(run, record.get("inputs"), folder / RUN_FILE)
+
+    def check_kept(self, run: Run, record: dict) -> None:
+        """A run's record kept in results.json against the plan: one made with other arguments is an error (a record
+        without `args` is checked on its schedule only, one without `inputs` on its arguments only)."""
         if record.get("args") is not None:
             made, asked = shlex.join(record["args"]), shlex.join(portable(self.command(run)))
         else:
@@ -192,6 +174,37 @@ class Bench:
         if made != asked:
             raise BenchError(f"run {run.key} in {self.out / RESULTS_FILE} was made with {made}, not {asked}; "
                              "use another --out")
+        self._check_inputs(run, record.get("inputs"), self.out / RESULTS_FILE)
+
+    def _check_inputs(self, run: Run, recorded: dict | None, where: Path) -> None:
+        if recorded is None:
+            return
+        now, expert = self.inputs(run), self.experts[run.task]
+        for key, what in (("preset_sha256", f"preset than {self.presets[run.task]}"),
+                          ("expert_returns_sha256", f"expert dataset than {expert.root} (other episode returns)")):
+            if recorded.get(key) != now[key]:
+                raise BenchError(f"run {run.key} in {where} was made with another {what}; use another --out")
+
+    def check_archive(self) -> None:
+        """Every run kept in results.json outside the plan but of a planned task shares the plan's table rows, so it
+        must match what the plan would run for its seed (checked before any run starts)."""
+        planned = {run.key for run in self.runs}
+        for key, record in self.archive.runs.items():
+            if key in planned or record["task"] not in self.presets:
+                continue
+            run = Run(record["task"], record["trajectories"], record["variant"], record["seed"],
+                      record["diffusion_steps"])
+            if run.variant not in VARIANTS or run.key != key:
+                raise BenchError(f"{self.out / RESULTS_FILE} is not a bench report (run record {key} names "
+                                 f"{run.key})")
+            self.check_kept(run, record)
+
+    def archived(self, run: Run) -> dict | None:
+        """The run's record in the last results.json if nothing of its folder is left (checked by `check_kept`)."""
+        record, folder = self.archive.runs.get(run.key), self.run_dir(run)
+        if record is None or any((folder / name).exists() for name in (RUN_FILE, LOG_FILE, TRAIN_DIR)):
+            return None
+        self.check_kept(run, record)
         return record
 
     def state(self, run: Run) -> str:
@@ -199,16 +212,13 @@ class Bench:
         if (archived := self.archived(run)) is not None:
             return "done" if archived["status"] == "done" else "fresh"  # an unfinished one lost its checkpoint
         record = self.record(run)
-        if record and record["argv"][1:] != self.command(run)[1:]:  # the lerobot-train path may differ
-            raise BenchError(f"run {run.key} in {self.out} was started with other arguments "
-                             f"({shlex.join(record['argv'][1:])}); use another --out")
+        self.check_record(run, record)
         if record.get("status") == "done":
             return "done"
         return "resume" if (self.run_dir(run) / TRAIN_DIR / RESUME_CONFIG).is_file() else "fresh"
 
     def _write_record(self, run: Run, **fields) -> None:
-        path = self.run_dir(run) / RUN_FILE
-        path.write_text(json.dumps({**self.record(run), **fields}, indent=2) + "\n")
+        write_atomic(self.run_dir(run) / RUN_FILE, json.dumps({**self.record(run), **fields}, indent=2) + "\n")
 
     def launch(self, run: Run) -> tuple[subprocess.Popen, int]:
         """Start (or resume) `run`; its lock is held by this process and the child until both have exited."""
@@ -226,6 +236,7 @@ class Bench:
             if state == "fresh":
                 shutil.rmtree(folder / TRAIN_DIR, ignore_errors=True)  # killed before its first checkpoint
                 argv = fields["argv"] = self.command(run)
+                fields["inputs"] = self.inputs(run)
             else:
                 argv = [_lerobot_train(), f"--config_path={folder / TRAIN_DIR / RESUME_CONFIG}", "--resume=true"]
             now = time.strftime("%Y-%m-%d %H:%M:%S %z")
@@ -282,6 +293,17 @@ class Bench:
         return failed
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` through a temporary file beside it: an interrupted write leaves the old file."""
+    partial = path.with_name(f".{path.name}.partial")
+    try:
+        partial.write_text(text)
+        os.replace(partial, path)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+
+
 def _lerobot_train() -> str:
     local = Path(sys.executable).parent / "lerobot-train"
     found = str(local) if local.is_file() else shutil.which("lerobot-train")
@@ -300,19 +322,6 @@ def _parent_death_hook() -> Callable[[], None] | None:
     return None if glibc is None else functools.partial(glibc.prctl, _PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _datasets(specs: list[str], tasks: list[str]) -> dict[str, Path]:
-    roots: dict[str, Path] = {}
-    for spec in specs:
-        task, sep, root = spec.partition("=")
-        if not sep or task not in TASKS:
-            raise BenchError(f"--dataset {spec}: expected TASK=ROOT with TASK one of {', '.join(TASKS)}")
-        roots[task] = Path(root).resolve()
-    missing = [t for t in tasks if t not in roots]
-    if missing:
-        raise BenchError(f"no expert dataset for task '{missing[0]}': pass --dataset {missing[0]}=<dataset root>")
-    return roots
-
-
 def plan(args: argparse.Namespace) -> Bench:
     """The Bench of parsed CLI arguments; every bad input is a BenchError."""
     for kind, names, known in (("task", args.tasks, TASKS), ("variant", args.variants, VARIANTS)):
@@ -323,7 +332,7 @@ def plan(args: argparse.Namespace) -> Bench:
     own = [a for a in train_args if a.startswith(OWN_FLAGS)]
     if own:
         raise BenchError(f"{own[0]}: the bench sets this itself (use its own options, e.g. --steps)")
-    roots = _datasets(args.dataset, args.tasks)
+    roots = dataset_roots(args.dataset, args.tasks)
     presets = {t: (args.configs / f"sd2ail_{t}.json").resolve() for t in args.tasks}
     for task, preset in presets.items():
         if not preset.is_file():
@@ -336,30 +345,11 @@ def plan(args: argparse.Namespace) -> Bench:
     runs = list(dict.fromkeys(runs))
     out = args.out.resolve()
     archive = load_archive(out, experts)
-    return Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, archive)
+    bench = Bench(out, runs, experts, presets, args.steps, args.eval_freq, args.save_freq, train_args, archive)
+    bench.check_archive()
+    return bench
 
 
 def portable(argv: list[str]) -> list[str]:
     """A lerobot-train argv without the program and the machine's paths: what a kept record is checked against."""
     return [a for a in argv[1:] if not a.startswith(PATH_FLAGS)]
-
-
-def load_archive(out: Path, experts: dict[str, Expert]) -> Archive:
-    """`out`'s results.json (empty if there is none); one made with another expert dataset is an error."""
-    path = out / RESULTS_FILE
-    if not path.is_file():
-        return Archive()
-    try:
-        report = json.loads(path.read_text())
-        archive = Archive({r["key"]: r for r in report["runs"]}, dict(report["tasks"]))
-        lacking = next((f"a run record lacks '{k}'" for r in archive.runs.values() for k in RECORD_KEYS if k not in r),
-                       None)
-    except (ValueError, KeyError, TypeError) as e:
-        lacking = f"{type(e).__name__}: {e}"
-    if lacking:
-        raise BenchError(f"{path} is not a bench report ({lacking}); move it away or use another --out")
-    for task, expert in experts.items():
-        if task in archive.tasks and archive.tasks[task].get("episode_returns") != expert.returns:
-            raise BenchError(f"{path} was made with another expert dataset for task '{task}' (episode returns differ "
-                             f"from {expert.root}'s); use another --out")
-    return archive

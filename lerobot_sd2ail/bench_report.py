@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_sd2ail import analysis
-from lerobot_sd2ail.bench import LOG_FILE, RESULTS_FILE, TASKS, Bench, BenchError, Run, portable, relative
+from lerobot_sd2ail.bench import LOG_FILE, Bench, Run, portable, relative, write_atomic
+from lerobot_sd2ail.bench_inputs import RESULTS_FILE, TASKS, BenchError
 
 TABLE = "table.md"
 ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr",  # the paper's analyses
@@ -90,6 +91,7 @@ def run_results(bench: Bench, run: Run) -> dict:
         return archived
     folder = bench.run_dir(run)
     record = bench.record(run)
+    bench.check_record(run, record)  # a report of runs made with other arguments would label them with these
     log = folder / LOG_FILE
     evals, metrics = parse_log(log.read_text(errors="replace")) if log.is_file() else ([], [])
     evals = [{**e, "return": _finite(e["return"]), "episode_returns": [_finite(r) for r in e["episode_returns"]]}
@@ -100,7 +102,8 @@ def run_results(bench: Bench, run: Run) -> dict:
     missing = [s for s in range(eval_freq, steps + 1, eval_freq) if s not in got] if status == "done" else []
     return {"key": run.key, "task": run.task, "env": TASKS[run.task], "trajectories": run.trajectories,
             "variant": run.variant, "label": run.label, "diffusion_steps": run.diffusion_steps, "seed": run.seed,
-            "args": portable(record["argv"]) if "argv" in record else None, "launches": _launches(record),
+            "args": portable(record["argv"]) if "argv" in record else None, "inputs": record.get("inputs"),
+            "launches": _launches(record),
             "status": status, "steps": steps, "eval_freq": eval_freq, "evals": evals, "missing_evals": missing,
             "analysis": [{k: _finite(v) if k != "env_steps" else v for k, v in m.items()} for m in metrics],
             "log": relative(log, bench.out)}
@@ -285,8 +288,8 @@ def write_report(bench: Bench) -> list[Path]:
     bench.out.mkdir(parents=True, exist_ok=True)
     results = collect(bench)
     paths = [bench.out / RESULTS_FILE, bench.out / TABLE]
-    paths[0].write_text(json.dumps(results, indent=1, allow_nan=False) + "\n")
-    paths[1].write_text(markdown_table(results))
+    write_atomic(paths[0], json.dumps(results, indent=1, allow_nan=False) + "\n")
+    write_atomic(paths[1], markdown_table(results))
     groups: dict[tuple[str, int], list[dict]] = {}
     for r in results["runs"]:
         groups.setdefault((r["task"], r["trajectories"]), []).append(r)

@@ -20,9 +20,9 @@ from packaging.version import Version
 from safetensors.torch import load_file
 
 from lerobot_sd2ail import analysis
-from lerobot_sd2ail.bench import machine
+from lerobot_sd2ail.bench import RESUME_CONFIG, TRAIN_DIR, Bench, BenchError, machine, plan, portable, write_atomic
 from lerobot_sd2ail.bench_report import summarise
-from lerobot_sd2ail.cli import main
+from lerobot_sd2ail.cli import build_parser, main
 
 
 def test_rows_report_finished_seeds_and_show_running_ones_only_while_none_has_finished():
@@ -101,6 +101,90 @@ def bench(hopper_demos: Path, tmp_path_factory) -> dict:
     second = main(argv)
     return {"out": out, "argv": argv, "first": first, "second": second, "interrupted": interrupted,
             "demos": hopper_demos}
+
+
+def planned(argv: list[str], configs: Path | None = None, seeds: str = "0") -> Bench:
+    """The Bench `argv` plans (optionally with presets from `configs` and other seeds), as `bench` builds it."""
+    argv = [*argv]
+    argv[argv.index("--seeds") + 1] = seeds
+    split = argv.index("--")
+    return plan(build_parser().parse_args([*argv[:split], *(["--configs", str(configs)] if configs else []),
+                                           *argv[split:]]))
+
+
+def started(bench: Bench, **record) -> Path:
+    """run.json of the plan's first run as `bench` writes it when it starts the run."""
+    run = bench.runs[0]
+    folder = bench.run_dir(run)
+    folder.mkdir(parents=True, exist_ok=True)
+    fields = {"argv": bench.command(run), "inputs": bench.inputs(run), "status": "done", **record}
+    (folder / "run.json").write_text(json.dumps(fields))
+    return folder
+
+
+def test_a_started_run_is_refused_after_its_preset_or_expert_returns_change(hopper_demos, tmp_path, capsys):
+    configs, demos = tmp_path / "configs", tmp_path / "demos"
+    configs.mkdir()
+    shutil.copy(Path("configs/sd2ail_hopper.json"), configs)
+    shutil.copytree(hopper_demos, demos)
+    argv = bench_argv(tmp_path / "out", demos)
+    bench = planned(argv, configs)
+    started(bench)
+    assert bench.state(bench.runs[0]) == "done"
+    preset = configs / "sd2ail_hopper.json"
+    original = preset.read_text()
+    preset.write_text(json.dumps({**json.loads(original), "steps": 123}))
+    with pytest.raises(BenchError, match=f"run.json was made with another preset than {preset}; use another --out"):
+        planned(argv, configs).state(bench.runs[0])
+    preset.write_text(original)
+    metadata = demos / "meta" / "sd2ail.json"
+    recorded = json.loads(metadata.read_text())
+    recorded["episode_returns"][0] += 1.0  # the same root, recorded again
+    metadata.write_text(json.dumps(recorded))
+    with pytest.raises(BenchError, match=f"another expert dataset than {demos} \\(other episode returns\\)"):
+        planned(argv, configs).state(bench.runs[0])
+    dry_run = [*argv[:1], "--dry-run", "--configs", str(configs), *argv[1:]]
+    assert main(dry_run) == 2 and "another expert dataset" in capsys.readouterr().err
+
+
+def test_a_checkpoint_without_its_arguments_or_a_report_of_other_arguments_is_refused(hopper_demos, tmp_path, capsys):
+    argv = bench_argv(tmp_path / "out", hopper_demos)
+    bench = planned(argv)
+    folder = bench.run_dir(bench.runs[0])
+    (folder / TRAIN_DIR / RESUME_CONFIG).parent.mkdir(parents=True)
+    (folder / TRAIN_DIR / RESUME_CONFIG).write_text("{}")
+    with pytest.raises(BenchError, match="has a checkpoint in .* but .*run.json records no arguments; remove"):
+        bench.state(bench.runs[0])
+    started(bench, argv=bench.command(bench.runs[0])[:-1])  # one lerobot-train argument less
+    assert main([*argv[:1], "--report-only", *argv[1:]]) == 2  # the report would label it with these arguments
+    err = capsys.readouterr().err
+    assert "was started with other arguments" in err and err.count("\n") == 1
+    assert not (tmp_path / "out" / "results.json").exists()
+
+
+def test_kept_runs_outside_the_plan_must_match_what_the_plan_runs_for_their_seed(hopper_demos, tmp_path, capsys):
+    out = tmp_path / "out"
+    bench = planned(bench_argv(out, hopper_demos))
+    run, expert = bench.runs[0], bench.experts["hopper"]
+    record = {"key": run.key, "task": run.task, "trajectories": run.trajectories, "variant": run.variant,
+              "seed": run.seed, "diffusion_steps": None, "status": "done", "steps": 200, "eval_freq": 100,
+              "args": portable(bench.command(run)), "inputs": bench.inputs(run), "evals": [], "analysis": []}
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps({"runs": [record], "tasks": {"hopper": {
+        "episode_returns": expert.returns, "expert_return": expert.mean_return}}}))
+    assert planned(bench_argv(out, hopper_demos), seeds="1").archive.runs.keys() == {run.key}
+    with pytest.raises(BenchError, match=f"run {run.key} in .* was made with .*--steps=200.*, not .*--steps=400"):
+        planned(bench_argv(out, hopper_demos, steps=400), seeds="1")  # its table rows would mix both
+    argv = bench_argv(out, hopper_demos, steps=400)
+    assert main([*argv[:1], "--dry-run", *argv[1:]]) == 2 and "was made with" in capsys.readouterr().err
+
+
+def test_an_interrupted_write_leaves_the_old_file(tmp_path):
+    path = tmp_path / "results.json"
+    write_atomic(path, "old")
+    with pytest.raises(UnicodeEncodeError):
+        write_atomic(path, "new \ud800")  # fails while writing
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
 
 
 def reference_machine() -> dict:

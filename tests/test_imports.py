@@ -78,7 +78,7 @@ LAYERS = {
     "training": ["context", "collector", "run_metrics", "run_state", "signals", "online", "learner"],
     "IO": ["protocols", "synthetic", "hub", "recording", "converters"],
     "LeRobot policy": ["modeling_sd2ail", ""],
-    "tools": ["train_args", "cli", "bench", "bench_report"],
+    "tools": ["train_args", "cli", "bench_inputs", "bench", "bench_report"],
 }
 RANK = {".".join(filter(None, [PACKAGE, m])): rank for rank, mods in enumerate(LAYERS.values()) for m in mods}
 
