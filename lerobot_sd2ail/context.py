@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lerobot_sd2ail import internals
-from lerobot_sd2ail.datasets import dataset_task, read_sd2ail_metadata
+from lerobot_sd2ail.configuration_sd2ail import COMPILE_MIN_STEPS
+from lerobot_sd2ail.datasets import dataset_task, read_json, read_sd2ail_metadata
 from lerobot_sd2ail.envs import task_spaces
-from lerobot_sd2ail.errors import ConfigError
+from lerobot_sd2ail.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
@@ -106,3 +107,22 @@ def resolve_task(config: SD2AILConfig, context: TrainContext | None, meta: LeRob
             "sd2ail samples expert and agent batches from in-memory buffers; lerobot-train's dataloader batch is "
             "unused and costs ~0.75 ms per frame: pass --batch_size=1 --num_workers=0 (the presets do)"
         )
+
+
+def warn_if_steps_changed(config: SD2AILConfig, context: TrainContext) -> None:
+    """On resume with other --steps than the checkpoint's: warn where a default follows --steps (eta's horizon
+    without eta_anneal_steps, compile_model's threshold), since the run then repeats neither --steps from the start."""
+    path = context.resume_dir / internals.PRETRAINED_MODEL_DIR / "train_config.json"
+    before = read_json(path, CheckpointError).get("steps") if path.is_file() else None
+    if before is None or before == context.steps:
+        return
+    follow = []  # (what follows --steps, the field that fixes it)
+    if config.eta_anneal_steps is None:
+        follow.append(("eta's anneal horizon", "--policy.eta_anneal_steps"))
+    if config.compile_model is None and (before >= COMPILE_MIN_STEPS) != (context.steps >= COMPILE_MIN_STEPS):
+        follow.append(("whether the diffusion passes compile", "--policy.compile_model"))
+    if follow:
+        logger.warning("sd2ail: resuming with --steps=%d, not the checkpoint's %d: %s %s --steps from here, so the "
+                       "run repeats neither --steps from the start; set %s to extend a run exactly", context.steps,
+                       before, " and ".join(what for what, _ in follow), "follows" if len(follow) == 1 else "follow",
+                       " and ".join(flag for _, flag in follow))

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.configuration_sd2ail import COMPILE_MIN_STEPS, SD2AILConfig
-from lerobot_sd2ail.context import TrainContext, find_train_context, resolve_task
+from lerobot_sd2ail.context import TrainContext, find_train_context, resolve_task, warn_if_steps_changed
 from lerobot_sd2ail.datasets import ExpertArrays, load_expert_arrays
 from lerobot_sd2ail.hub import (
     check_can_push,
@@ -108,6 +108,8 @@ class SD2AILPolicy(SD2AILModel):
         if self.dataset_meta is None:
             raise ValueError("sd2ail training needs the expert dataset's metadata (make_policy(..., ds_meta=...))")
         apply_training_settings(cfg.torch_threads, cfg.tune_allocator)
+        if self._resuming:
+            warn_if_steps_changed(cfg, ctx)
         self._compile(ctx.steps if ctx else 0)
         arrays, self._experts = self._experts if self._experts is not None else self._load_experts(), None
         if cfg.normalize_observations and not self._resuming:

@@ -363,15 +363,23 @@ def hopper_is_healthy(observations: np.ndarray) -> list[bool]:
 
 @pytest.mark.slow
 def test_resume_is_exact(hopper_demos, tmp_path: Path):
-    """2n uninterrupted steps == n steps + --resume + n steps: identical weights, buffers and RNG stream."""
-    common = [*TINY, *data_args(hopper_demos, "[0,2]"), "--save_freq=60"]
-    straight, split = tmp_path / "straight", tmp_path / "split"
+    """A run resumed from its checkpoint at n of 2n steps == the uninterrupted run (weights, buffers, RNG streams),
+    with eta's horizon following --steps (the default); extending a run to other --steps warns that it does not."""
+    defaults = [a for a in TINY if not a.startswith("--policy.eta_anneal_steps=")]
+    common = [*defaults, *data_args(hopper_demos, "[0,2]"), "--save_freq=60"]
+    straight, resumed, extended = tmp_path / "straight", tmp_path / "resumed", tmp_path / "extended"
     train([*common, "--steps=120", f"--output_dir={straight}"])
-    train([*common, "--steps=60", f"--output_dir={split}"])
-    config = split / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    train([f"--config_path={config}", "--resume=true", "--steps=120"])
-    assert_same_run_state(straight / "checkpoints/000120", split / "checkpoints/000120")
-    assert json.loads((split / "checkpoints/000120/sd2ail_state/state.json").read_text())["env.steps"] == 120
+    shutil.copytree(straight / "checkpoints" / "000060", resumed / "checkpoints" / "000060")  # stopped there
+    config = resumed / "checkpoints" / "000060" / "pretrained_model" / "train_config.json"
+    log = train([f"--config_path={config}", "--resume=true", f"--output_dir={resumed}"])
+    assert "not the checkpoint's" not in log.stdout + log.stderr
+    assert_same_run_state(straight / "checkpoints/000120", resumed / "checkpoints/000120")
+    assert json.loads((resumed / "checkpoints/000120/sd2ail_state/state.json").read_text())["env.steps"] == 120
+    train([*common, "--steps=60", f"--output_dir={extended}"])
+    config = extended / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    log = train([f"--config_path={config}", "--resume=true", "--steps=120"])
+    assert ("resuming with --steps=120, not the checkpoint's 60: eta's anneal horizon follows --steps from here"
+            in log.stdout + log.stderr)
 
 
 @pytest.mark.slow
