@@ -373,7 +373,7 @@ def test_lerobots_factory_gives_the_plugins_processors_and_they_pass_raw_values(
     assert ACTION in policy.config.output_features
 
 
-def test_an_update_refreshes_the_priorities_of_its_own_batch_and_moves_the_targets_once(hopper_demos):
+def test_an_update_weights_its_bce_by_pedr_refreshes_its_batchs_priorities_and_moves_the_targets_once(hopper_demos):
     policy = make(hopper_demos, expert_batch_size=16)
     train_steps(policy, 25)  # past the warm-up: updates run
     run, cfg = policy.online_run, policy.config
@@ -385,11 +385,24 @@ def test_an_update_refreshes_the_priorities_of_its_own_batch_and_moves_the_targe
     policy.discriminator.train_confidence = lambda x: seen.setdefault("d", train_confidence(x))
     expert_leaves = [buf.tree.leaves(torch.arange(buf.count)).clone() for buf in run.experts.buffers]
     target_before = [p.detach().clone() for p in policy.sac.critic_target.parameters()]
-    train_steps(policy, 1)
+    _, metrics = train_steps(policy, 1)
 
     idx_e, idx_p, d = seen["experts"][0], seen["pseudo"][0], seen["d"].detach().double()
     n_e = sum(i.numel() for i in idx_e)
     d_e = d[:n_e].split([i.numel() for i in idx_e])
+    # the loss terms by hand from the drawn weights and the batch's D (expert, agent, pseudo rows in that order)
+    w_e, w_p = seen["experts"][2].double(), seen["pseudo"][2].double()
+    d_real, d_agent, d_pseudo = d[:n_e], d[n_e : n_e + cfg.agent_batch_size], d[n_e + cfg.agent_batch_size :]
+
+    def log(x: torch.Tensor) -> torch.Tensor:
+        return x.clamp(cfg.reward_eps, 1 - cfg.reward_eps).log()
+
+    assert (w_e < 1).any() and (w_p < 1).any()  # PEDR weights, not ones
+    assert metrics["loss_d_expert"] == pytest.approx(float((w_e * -log(d_real)).mean()), rel=1e-5)
+    assert metrics["loss_d_agent"] == pytest.approx(float(-log(1 - d_agent).mean()), rel=1e-5)
+    assert metrics["loss_d_pseudo"] == pytest.approx(float((w_p * -log(d_pseudo)).mean()), rel=1e-5)
+    means = (metrics["d_real"], metrics["d_agent"], metrics["d_pseudo"])
+    assert means == pytest.approx((float(d_real.mean()), float(d_agent.mean()), float(d_pseudo.mean())), rel=1e-5)
     checks = [*zip(run.experts.buffers, idx_e, d_e, strict=True), (run.pseudo, idx_p, d[n_e + cfg.agent_batch_size :])]
     assert len(idx_e) == 4 and d.numel() == n_e + cfg.agent_batch_size + cfg.pseudo_batch_size
     for buf, idx, d_batch in checks:
