@@ -49,7 +49,8 @@ def test_bundled_demos_replay_from_the_bundled_expert(task: str, expert: str, de
     assert dataset.meta.total_episodes == 16 == len(meta["episode_returns"])
     frames = dataset.hf_dataset.with_format("numpy")[:]
     first = frames["episode_index"] == 0
-    np.testing.assert_allclose(frames["next.reward"][first].sum(), meta["episode_returns"][0], rtol=1e-5)
+    summed = np.bincount(frames["episode_index"], weights=np.asarray(frames["next.reward"], np.float64).ravel())
+    np.testing.assert_allclose(summed, meta["episode_returns"], rtol=1e-5)  # every episode's recorded return
     returns = np.asarray(meta["episode_returns"])
     checked = json.loads((DATA / expert / "expert.json").read_text())
     assert checked["task"] == task
