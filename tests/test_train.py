@@ -17,6 +17,7 @@ import pytest
 import torch
 from conftest import DEMO_REPO_ID, local_files
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.random_utils import set_seed
 from safetensors.torch import load_file, save_file
 
 from lerobot_sd2ail.analysis import frechet_distance
@@ -210,6 +211,11 @@ def test_record_from_the_checkpoint(trained: Path, tmp_path: Path):
     sampled = columns["sampled"]
     assert not torch.allclose(sampled["action"][0], det["action"][0])  # same reset seed, same first observation
     torch.testing.assert_close(sampled["observation.state"][0], det["observation.state"][0], rtol=0, atol=0)
+    set_seed(5)  # the recorder seeds the global RNGs the actor samples from: one draw a frame, in order
+    obs = sampled["observation.state"]
+    drawn = torch.cat([policy.select_action({"observation.state": obs[i : i + 1]}, deterministic=False)
+                       for i in range(len(obs))])
+    torch.testing.assert_close(sampled["action"], drawn, rtol=0, atol=1e-6)
 
 
 @pytest.mark.slow
