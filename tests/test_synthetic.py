@@ -95,6 +95,32 @@ def test_synthesize_reports_the_admission_rate_of_the_scored_candidates(hopper_d
     assert "64 → 10 (100.0% of the candidates had D > tau)" in (tmp_path / "s" / "README.md").read_text()
 
 
+def test_synthesize_writes_exactly_the_candidates_whose_d_beats_tau(hopper_demos, tmp_path, capsys):
+    """The same seed scores the same 64 candidates: with tau at their median D, the second run admits the 32 above
+    it and writes the first 10 of those, in order, each with its D."""
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    config = SD2AILConfig(device="cpu", disc_hidden_dim=32, actor_hidden_dims=[32], critic_hidden_dims=[32])
+    make_policy(config, ds_meta=meta).save_pretrained(tmp_path / "model")
+
+    def synthesize(name: str, samples: int, tau: float) -> str:
+        argv = ["synthesize", "--policy.path", str(tmp_path / "model"), "--num-samples", str(samples),
+                "--batch-size", "64", "--tau", repr(tau), "--repo-id", f"local/{name}", "--root", str(tmp_path / name)]
+        assert main(argv) == 0
+        return capsys.readouterr().out
+
+    synthesize("all", 64, 1e-6)  # every candidate passes: all 64 with their D
+    everything = read_pseudo_expert_dataset(tmp_path / "all", "Hopper-v5")
+    tau = float(np.median(everything.confidence))
+    out = synthesize("filtered", 10, tau)
+    above = everything.confidence > tau
+    assert above.sum() == 32 and f"64 candidates scored, 32 (50.0%) with D > tau = {tau:.4g}" in out
+    kept = read_pseudo_expert_dataset(tmp_path / "filtered", "Hopper-v5")
+    for field in ("observations", "actions", "confidence"):
+        np.testing.assert_array_equal(getattr(kept, field), getattr(everything, field)[above][:10])
+    recorded = json.loads((tmp_path / "filtered" / "meta" / "sd2ail.json").read_text())
+    assert (recorded["frames"], recorded["candidates"], recorded["passed"]) == (10, 64, 32)
+
+
 @pytest.mark.slow
 def test_without_expert_dataset_synthesize_starts_from_the_checkpoints_own_expert_data(tmp_path):
     """The bundled checkpoint records its expert data (local/hopper_expert, episode 0): found under $HF_LEROBOT_HOME,
