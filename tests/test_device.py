@@ -35,7 +35,7 @@ def test_every_training_tensor_lives_on_the_policy_device(hopper_demos, device):
     assert run.updates == 10 and len(run.pseudo) > 0 and len(run.replay) == 29  # the last update is a log step
     placed = {**run_tensors(run), **dict(policy.named_parameters()), **dict(policy.named_buffers())}
     wrong = {name: str(t.device) for name, t in placed.items() if t.device.type != device}
-    assert not wrong
+    assert not wrong  # on the CPU this holds whatever the code does: the cuda case is the placement check
     assert all(isinstance(v, float | int) for v in metrics.values()), metrics  # logged values are host numbers
     assert {"fd_pseudo_real", "reward_env_corr", "loss_discriminator"} <= metrics.keys()
 
