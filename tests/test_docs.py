@@ -181,6 +181,12 @@ def ran_by_outputs(command: Command, out: Path) -> bool:
     return True
 
 
+def run_and_find(argv: list[str], env: dict[str, str], written: str) -> None:
+    """Run a command that writes `written` into its output folder; it must be there afterwards."""
+    run(argv, env)
+    assert (output_folder(argv) / written).is_file(), f"{shlex.join(argv)} wrote no {written}"
+
+
 def check(command: Command, out: Path, monkeypatch) -> str:
     """Run or parse one command; returns how it was checked."""
     argv, env = resolved(command, out), dict(command.env)
@@ -193,14 +199,15 @@ def check(command: Command, out: Path, monkeypatch) -> str:
         if trains and ran_by_outputs(command, out):
             return "ran (by the outputs fixture)"
         if trains:
-            run([str(BIN / program), *argv[1:], *TRAIN_SMALL], env)
+            run_and_find([str(BIN / program), *argv[1:], *TRAIN_SMALL], env, WRITTEN_BY[QUICK])
             return "ran"
         return "parsed"
     if program == "lerobot-eval":
         policy = next(a.split("=", 1)[1] for a in argv if a.startswith("--policy.path="))
         if Path(policy).is_dir():
             parse_lerobot(program, argv[1:], monkeypatch)
-            run([str(BIN / program), *fresh(argv, out, command.source)[1:], *EVAL_SMALL], env)
+            run_and_find([str(BIN / program), *fresh(argv, out, command.source)[1:], *EVAL_SMALL], env,
+                         "eval_info.json")
             return "ran"
         local = f"--policy.path={out / 'quick/checkpoints/last/pretrained_model'}"  # a Hub id: offline, its twin
         parse_lerobot(program, [local if a.startswith("--policy.path=") else a for a in argv[1:]], monkeypatch)
@@ -211,13 +218,14 @@ def check(command: Command, out: Path, monkeypatch) -> str:
         args = build_parser().parse_args(argv[1:])
         verb, root = argv[1], getattr(args, "root", None)
         if verb == "record" and root is not None and Path(root).is_relative_to(out):
-            run([str(BIN / program), *fresh(argv, out, command.source)[1:], "--episodes", "1", "--max-steps", "20"],
-                env)
+            run_and_find([str(BIN / program), *fresh(argv, out, command.source)[1:], "--episodes", "1", "--max-steps",
+                          "20"], env, WRITTEN_BY[SYNTHESIZE])
             return "ran"
         if verb == "synthesize" and Path(args.policy_path).is_dir() and not args.push_to_hub:
             if ran_by_outputs(command, out):
                 return "ran (by the outputs fixture)"
-            run([str(BIN / program), *fresh(argv, out, command.source)[1:], *SYNTHESIZE_SMALL], env)
+            run_and_find([str(BIN / program), *fresh(argv, out, command.source)[1:], *SYNTHESIZE_SMALL], env,
+                         WRITTEN_BY[SYNTHESIZE])
             return "ran"
         if verb == "bench":  # --dry-run among the bench's own options, before any `--` (lerobot-train's arguments)
             own = argv[1:argv.index("--")] if "--" in argv else argv[1:]
