@@ -272,6 +272,11 @@ class SD2AILConfig(PreTrainedConfig):
         """Whether a discriminator is trained (every variant but plain SAC and BC)."""
         return self.reward_source == "discriminator" and not self.behavior_cloning
 
+    def compiles(self, steps: int) -> bool:
+        """Whether a run of `steps` lerobot-train steps compiles the diffusion passes (compile_model, else its default:
+        runs of at least COMPILE_MIN_STEPS)."""
+        return self.compile_model if self.compile_model is not None else steps >= COMPILE_MIN_STEPS
+
     @property
     def uses_pseudo_experts(self) -> bool:
         """Pseudo-experts need a diffusion model to sample from."""

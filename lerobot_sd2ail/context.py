@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lerobot_sd2ail import internals
-from lerobot_sd2ail.configuration_sd2ail import COMPILE_MIN_STEPS
 from lerobot_sd2ail.datasets import dataset_task, read_json, read_sd2ail_metadata
 from lerobot_sd2ail.envs import task_spaces
 from lerobot_sd2ail.errors import CheckpointError, ConfigError
@@ -119,7 +118,7 @@ def warn_if_steps_changed(config: SD2AILConfig, context: TrainContext) -> None:
     follow = []  # (what follows --steps, the field that fixes it)
     if config.eta_anneal_steps is None:
         follow.append(("eta's anneal horizon", "--policy.eta_anneal_steps"))
-    if config.compile_model is None and (before >= COMPILE_MIN_STEPS) != (context.steps >= COMPILE_MIN_STEPS):
+    if config.compiles(before) != config.compiles(context.steps):
         follow.append(("whether the diffusion passes compile", "--policy.compile_model"))
     if follow:
         logger.warning("sd2ail: resuming with --steps=%d, not the checkpoint's %d: %s %s --steps from here, so the "

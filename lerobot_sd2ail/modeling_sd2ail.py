@@ -17,7 +17,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from torch import Tensor
 
 from lerobot_sd2ail import internals
-from lerobot_sd2ail.configuration_sd2ail import COMPILE_MIN_STEPS, SD2AILConfig
+from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.context import TrainContext, find_train_context, resolve_task, warn_if_steps_changed
 from lerobot_sd2ail.datasets import ExpertArrays, load_expert_arrays
 from lerobot_sd2ail.hub import (
@@ -128,8 +128,7 @@ class SD2AILPolicy(SD2AILModel):
     def _compile(self, steps: int) -> None:
         """torch.compile the diffusion passes where `compile_model` asks for it (None: runs of COMPILE_MIN_STEPS+)."""
         cfg = self.config
-        wanted = cfg.compile_model if cfg.compile_model is not None else steps >= COMPILE_MIN_STEPS
-        if not wanted or self.discriminator is None or cfg.discriminator_type != "diffusion":
+        if not cfg.compiles(steps) or self.discriminator is None or cfg.discriminator_type != "diffusion":
             return
         skip = ("train_confidence",) if cfg.gradient_penalty_weight > 0 else ()  # double backward stays eager
         compiled = self.discriminator.diffusion.compile_passes(skip)
