@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from lerobot.configs.policies import PreTrainedConfig
+from huggingface_hub.errors import HFValidationError
+from huggingface_hub.utils import validate_repo_id
 from lerobot.utils.constants import HF_LEROBOT_HOME
 from lerobot.utils.random_utils import set_seed
 
@@ -54,6 +55,14 @@ def _integer(text: str, low: int) -> int:
     return value
 
 
+def _repo_id(text: str) -> str:
+    try:
+        validate_repo_id(text)
+    except HFValidationError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
 def _positive_int(text: str) -> int:
     return _integer(text, 1)
 
@@ -81,7 +90,7 @@ def _threshold(text: str) -> float:
 def _add_output_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True, help="Gymnasium task id, e.g. Hopper-v5")
     parser.add_argument("--task-kwargs", type=_json_object, default={}, help="JSON object passed to gym.make")
-    parser.add_argument("--repo-id", required=True, help="dataset repo id, e.g. user/hopper-expert")
+    parser.add_argument("--repo-id", type=_repo_id, required=True, help="dataset repo id, e.g. user/hopper-expert")
     parser.add_argument("--root", type=Path, help="output folder (must not exist; default $HF_LEROBOT_HOME/<repo-id>)")
 
 
@@ -143,11 +152,11 @@ def add_convert(subparsers: argparse._SubParsersAction) -> None:
 
 def _load_sd2ail(spec: str) -> tuple[Any, Path, str]:
     """(policy, local folder, description) of an SD2AIL checkpoint with a diffusion model to sample from."""
-    from lerobot_sd2ail.hub import checkpoint_dir
+    from lerobot_sd2ail.hub import checkpoint_dir, read_policy_config
     from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 
     local, source = checkpoint_dir(spec)
-    config = PreTrainedConfig.from_pretrained(local)
+    config = read_policy_config(local, spec)
     if config.type != "sd2ail" or not config.uses_pseudo_experts or config.env_task is None:
         raise CheckpointError(
             f"--policy.path {spec} is not a trained SD2AIL checkpoint with a diffusion discriminator "
@@ -199,8 +208,9 @@ def run_synthesize(args: argparse.Namespace) -> int:
         try:
             hub.push_dataset(root, args.repo_id, args.private)
         except hub.HubError as e:
-            raise hub.HubError(f"{e}; retry the upload with `lerobot-sd2ail push --root {root} --repo-id "
-                               f"{args.repo_id}`") from e
+            retry = ["lerobot-sd2ail", "push", "--root", str(root), "--repo-id", args.repo_id]
+            retry += ["--private"] if args.private else []
+            raise hub.HubError(f"{e}; retry the upload with `{shlex.join(retry)}`") from e
         print(f"pushed {root} to the dataset {args.repo_id}")
     return 0
 
@@ -239,15 +249,13 @@ def _expert_dataset(args: argparse.Namespace, summary: dict, how: str) -> tuple[
     repo_id = expert.get("repo_id")
     if not repo_id:
         raise InputError(f"{how}: pass --expert-dataset ROOT (the expert frames to noise), or --start noise")
-    root = HF_LEROBOT_HOME / repo_id
-    if not (root / "meta" / "info.json").is_file():
-        from lerobot_sd2ail.hub import HubError, download_dataset
+    from lerobot_sd2ail.hub import HubError, download_dataset
 
-        try:
-            root = download_dataset(repo_id)
-        except HubError as e:
-            raise InputError(f"{how} on {repo_id}, which is not in {HF_LEROBOT_HOME} ({e}): pass --expert-dataset "
-                             "ROOT (the expert frames to noise), or --start noise") from None
+    try:
+        root = download_dataset(repo_id)
+    except (HubError, DatasetValidationError) as e:
+        raise InputError(f"{how} on {repo_id}, which is not a dataset in {HF_LEROBOT_HOME} ({e}): pass "
+                         "--expert-dataset ROOT (the expert frames to noise), or --start noise") from None
     return root, args.expert_episodes if args.expert_episodes is not None else expert.get("episodes")
 
 
@@ -256,7 +264,8 @@ def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--policy.path", dest="policy_path", required=True,
                         help="SD2AIL checkpoint: local pretrained_model (or checkpoint) folder, or a Hub model id")
     parser.add_argument("--num-samples", type=_positive_int, required=True, help="admitted samples to write")
-    parser.add_argument("--repo-id", required=True, help="dataset repo id, e.g. user/hopper-pseudo-experts")
+    parser.add_argument("--repo-id", type=_repo_id, required=True,
+                        help="dataset repo id, e.g. user/hopper-pseudo-experts")
     parser.add_argument("--root", type=Path, help="output folder (must not exist; default $HF_LEROBOT_HOME/<repo-id>)")
     parser.add_argument("--tau", type=_threshold, help="admission threshold D > tau, in (0, 1) (default: the "
                         "checkpoint's mean D of its real experts, recorded in sd2ail_summary.json)")
@@ -293,7 +302,8 @@ def run_push(args: argparse.Namespace) -> int:
 
 def add_push(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("push", help="upload a local pseudo-expert dataset (e.g. after a failed push)")
-    parser.add_argument("--repo-id", required=True, help="dataset repo id on the Hub, e.g. user/hopper-pseudo-experts")
+    parser.add_argument("--repo-id", type=_repo_id, required=True,
+                        help="dataset repo id on the Hub, e.g. user/hopper-pseudo-experts")
     parser.add_argument("--root", type=Path, help="the local dataset (default $HF_LEROBOT_HOME/<repo-id>)")
     parser.add_argument("--private", action="store_true", help="create the Hub repo as private")
     parser.set_defaults(run=run_push)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import weakref
+
 import mujoco
 import numpy as np
 import torch
@@ -21,6 +23,7 @@ class Collector:
         """`fallen_tail_steps` (with `ignore_terminations`): end an episode that many steps after its first
         termination, as a truncation (bootstrapped), instead of running it to the time limit."""
         self.env = make_task_env(task, task_kwargs)
+        self._close = weakref.finalize(self, self.env.close)  # lerobot-train has no end-of-training hook
         self.ignore_terminations = ignore_terminations
         self.fallen_tail_steps = fallen_tail_steps
         self.fallen_at: int | None = None  # episode step of the current episode's first termination
@@ -33,6 +36,10 @@ class Collector:
         self.episode_length = 0
         self.last_return = float("nan")
         self.last_length = 0  # env steps of the last episode up to its first termination
+
+    def close(self) -> None:
+        """Close the env (also done when the collector is garbage-collected or the process exits)."""
+        self._close()
 
     def step(self, action: np.ndarray, replay: AgentReplay) -> None:
         """Apply `action` in [-1, 1] (scaled to the env's bounds) and store the transition."""

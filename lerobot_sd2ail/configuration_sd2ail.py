@@ -9,6 +9,8 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import torch
+from huggingface_hub.errors import HFValidationError
+from huggingface_hub.utils import validate_repo_id
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamConfig, OptimizerConfig, OptimizerParams
@@ -262,6 +264,12 @@ class SD2AILConfig(PreTrainedConfig):
         if any(pseudo_io.values()) and not self.uses_pseudo_experts:
             used = ", ".join(name for name, value in pseudo_io.items() if value)
             raise ConfigError(f"{used} needs pseudo-experts (a diffusion discriminator with use_pseudo_experts=true)")
+        for name in ("repo_id", "pseudo_export_repo_id"):  # checked here: lerobot-train pushes only after training
+            if getattr(self, name) is not None:
+                try:
+                    validate_repo_id(getattr(self, name))
+                except HFValidationError as e:
+                    raise ConfigError(f"{name}: {e}") from None
         if self.pseudo_export_repo_id and not self.push_to_hub:
             raise ConfigError(
                 "pseudo_export_repo_id is pushed with the model at the end of training: needs push_to_hub"

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
+import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -220,9 +222,19 @@ def read_json(path: Path, error: type[InputError]) -> Any:
 
 
 def check_new_root(root: Path) -> None:
-    """Refuse an output folder that already exists (datasets are never overwritten or merged)."""
+    """Refuse an output folder that already exists (datasets are never overwritten or merged), or one that cannot be
+    created: its nearest existing parent must be a writable folder."""
     if root.exists():
         raise DatasetValidationError(f"output folder {root} already exists; choose a new --root")
+    parent = Path(os.path.abspath(root)).parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise DatasetValidationError(f"output folder {root} cannot be created: {parent} is not a folder")
+    try:  # a real probe: permissions, read-only and virtual file systems alike
+        os.rmdir(tempfile.mkdtemp(prefix=".write-probe-", dir=parent))
+    except OSError as e:
+        raise DatasetValidationError(f"output folder {root} cannot be created in {parent} ({e.strerror})") from None
 
 
 def _expert_features(obs_dim: int, act_dim: int) -> dict[str, dict]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from importlib.resources import files
@@ -19,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import requests
 import torch
+from draccus.utils import DraccusException
 from huggingface_hub import HfApi, ModelCard, ModelCardData, constants, get_token, snapshot_download
 from huggingface_hub.errors import (
     EntryNotFoundError,
@@ -29,12 +31,14 @@ from huggingface_hub.errors import (
     RepositoryNotFoundError,
     RevisionNotFoundError,
 )
+from huggingface_hub.utils import validate_repo_id
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
 from lerobot.utils.constants import HF_LEROBOT_HOME
 
 from lerobot_sd2ail import internals, synthetic
 from lerobot_sd2ail.datasets import DatasetValidationError, read_json
-from lerobot_sd2ail.errors import CheckpointError, HubError, InputError
+from lerobot_sd2ail.errors import CheckpointError, HubError, InputError, plugin_error_in_chain
 
 if TYPE_CHECKING:
     from lerobot_sd2ail.protocols import TrainedPolicy
@@ -101,7 +105,28 @@ def checkpoint_dir(spec: str) -> tuple[Path, str]:
             local = Path(snapshot_download(spec, repo_type="model", allow_patterns=["*.json", "*.safetensors", "*.md"]))
     except HFValidationError as e:
         raise CheckpointError(f"--policy.path {spec} is neither a local checkpoint folder nor a Hub model id") from e
+    if not (local / "config.json").is_file():
+        raise CheckpointError(f"--policy.path {spec}: the Hub model has no config.json (not a LeRobot policy)")
     return local, f"{spec}@{local.name}"
+
+
+def read_policy_config(directory: Path, spec: str | Path) -> PreTrainedConfig:
+    """The LeRobot policy config of `directory` (a CheckpointError naming `spec` when config.json is not one)."""
+    path = directory / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"--policy.path {spec} has no config.json (pass a pretrained_model folder)")
+    raw = read_json(path, CheckpointError)
+    if not isinstance(raw, dict) or "type" not in raw:
+        raise CheckpointError(f"--policy.path {spec}: its config.json is not a LeRobot policy config (no 'type')")
+    try:
+        return PreTrainedConfig.from_pretrained(directory)
+    except DraccusException as e:
+        plugin_error = plugin_error_in_chain(e)
+        if plugin_error is not None:
+            raise plugin_error from None
+        problem = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise CheckpointError(f"--policy.path {spec}: its config.json is not a policy config this lerobot reads "
+                              f"({problem})") from None
 
 
 def read_summary(directory: Path) -> dict[str, Any]:
@@ -330,14 +355,27 @@ def compatible_revision(repo_id: str) -> str:
 
 
 def download_dataset(repo_id: str) -> Path:
-    """Download a dataset repo at LeRobot's codebase-version tag into $HF_LEROBOT_HOME/<repo_id>."""
-    root = HF_LEROBOT_HOME / repo_id
+    """$HF_LEROBOT_HOME/<repo_id>: the local copy if one is there, else the Hub repo at LeRobot's codebase-version tag,
+    downloaded into a temporary folder beside it and then moved into place (an existing folder is never written to)."""
     try:
-        with hub_errors(f"download dataset {repo_id}"):
-            revision = compatible_revision(repo_id)
-            snapshot_download(repo_id, repo_type="dataset", revision=revision, local_dir=root)
+        validate_repo_id(repo_id)
     except HFValidationError as e:
         raise DatasetValidationError(f"dataset {repo_id} is neither a local folder nor a Hub dataset id") from e
+    root = HF_LEROBOT_HOME / repo_id
+    if (root / "meta" / "info.json").is_file():
+        return root
+    if root.exists():
+        raise DatasetValidationError(f"{root} exists but is not a LeRobotDataset (no meta/info.json); move it away "
+                                     f"to download {repo_id} there")
+    with hub_errors(f"download dataset {repo_id}"):
+        revision = compatible_revision(repo_id)
+        root.parent.mkdir(parents=True, exist_ok=True)
+        partial = Path(tempfile.mkdtemp(prefix=f".{root.name}.download-", dir=root.parent))
+        try:
+            snapshot_download(repo_id, repo_type="dataset", revision=revision, local_dir=partial)
+            partial.rename(root)
+        finally:
+            shutil.rmtree(partial, ignore_errors=True)
     return root
 
 

@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot.utils.random_utils import set_seed
@@ -28,6 +27,7 @@ from lerobot_sd2ail.datasets import (
     out_of_bounds,
 )
 from lerobot_sd2ail.envs import TaskKwargs, make_task_env
+from lerobot_sd2ail.hub import read_policy_config
 
 Policy = Callable[[np.ndarray], Any]  # observation -> action; an optional `reset()` runs before each episode
 
@@ -45,9 +45,7 @@ class LeRobotPolicy:
     """A LeRobot checkpoint as an observation -> action function: preprocessor, select_action, postprocessor."""
 
     def __init__(self, path: Path, task: str, task_kwargs: TaskKwargs | None, deterministic: bool):
-        if not (path / "config.json").is_file():
-            raise DatasetValidationError(f"--policy.path {path} has no config.json (pass a pretrained_model folder)")
-        self.config = PreTrainedConfig.from_pretrained(path)
+        self.config = read_policy_config(path, path)
         spaces = data_format(task, task_kwargs)
         obs_dim, act_dim = spaces.obs_dim, spaces.act_dim
         for features, key, dim in ((self.config.input_features, OBS_STATE, obs_dim),

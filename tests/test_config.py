@@ -12,6 +12,8 @@ from lerobot_sd2ail.errors import ConfigError, HubError, InputError, SD2AILError
 INT = "must be an integer >= {}, got {}"
 NUM = "must be a finite number in {}, got {}"
 
+REPO_ID_RULES = (" or '-', '_', '.', '--' and '..' are forbidden, '-' and '.' cannot start or end the name, max "
+                 "length is 96")  # huggingface_hub's rule, checked before training (lerobot-train pushes after it)
 REFUSED = [
     ({"reward_source": "expert"}, "reward_source must be one of ('discriminator', 'env'), got 'expert'"),
     ({"discriminator_type": "cnn"}, "discriminator_type must be one of ('diffusion', 'mlp'), got 'cnn'"),
@@ -92,6 +94,10 @@ REFUSED = [
      "pseudo_seed_dataset needs pseudo-experts (a diffusion discriminator with use_pseudo_experts=true)"),
     ({"pseudo_export_repo_id": "user/x", "push_to_hub": False},
      "pseudo_export_repo_id is pushed with the model at the end of training: needs push_to_hub"),
+    ({"repo_id": "user/my model"}, f"repo_id: Repo id must use alphanumeric chars{REPO_ID_RULES}: 'user/my model'."),
+    ({"repo_id": "user/m", "pseudo_export_repo_id": "a/b/c"},
+     "pseudo_export_repo_id: Repo id must be in the form 'repo_name' or 'namespace/repo_name': 'a/b/c'. Use "
+     "`repo_type` argument if needed."),
 ]
 
 

@@ -262,6 +262,16 @@ def test_existing_output_folder_is_refused_untouched(tmp_path: Path, capsys):
     assert [p.name for p in root.iterdir()] == ["keep.txt"] and (root / "keep.txt").read_text() == "mine"
 
 
+def test_an_output_folder_that_cannot_be_created_is_refused_before_recording(tmp_path: Path, capsys):
+    (tmp_path / "file").write_text("mine")
+    for root, problem in ((tmp_path / "file" / "ds", f"{tmp_path / 'file'} is not a folder"),
+                          (Path("/proc/no-such-dir/ds"), "in /proc (No such file or directory)")):
+        code, err = run_cli(["record", "--policy.path", POLICY, "--episodes", "1"] + output_args(root), capsys)
+        assert code == 2 and err.strip().startswith(f"error: output folder {root} cannot be created"), err
+        assert err.strip().endswith(problem) and "Traceback" not in err
+    assert [p.name for p in tmp_path.iterdir()] == ["file"] and (tmp_path / "file").read_text() == "mine"
+
+
 def test_interrupted_write_removes_only_what_it_created(tmp_path: Path):
     """Ctrl-C while LeRobot writes 20 episodes: the new folders go, the existing parent stays as it was."""
     frames_, episodes = 3000, 20

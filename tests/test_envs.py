@@ -205,3 +205,29 @@ def test_health_checks_on_observations_agree_with_the_envs_is_healthy(task: str,
     assert np.logical_and.reduce(list(checks.values())).tolist() == healthy
     assert any(healthy) and (task == "Ant-v5" or not all(healthy))  # Hopper and Walker2d fall (random Ant stays up)
     assert health_checks("HalfCheetah-v5", None, np.asarray(observations)[:, :1]) is None
+
+
+def test_collector_closes_its_env_once_when_closed_or_dropped(monkeypatch):
+    import gc
+
+    from lerobot_sd2ail import collector as collector_module
+    from lerobot_sd2ail.envs import make_task_env
+
+    closed = []
+
+    def make_recording_close(task, task_kwargs):
+        env = make_task_env(task, task_kwargs)
+        close = env.close
+        env.close = lambda: (closed.append(task), close())
+        return env
+
+    monkeypatch.setattr(collector_module, "make_task_env", make_recording_close)
+    dropped = collector_module.Collector("Hopper-v5", {}, seed=0, ignore_terminations=False)
+    del dropped
+    gc.collect()
+    assert closed == ["Hopper-v5"]
+    explicit = collector_module.Collector("Hopper-v5", {}, seed=0, ignore_terminations=False)
+    explicit.close()
+    del explicit
+    gc.collect()
+    assert closed == ["Hopper-v5", "Hopper-v5"]

@@ -6,6 +6,8 @@ dies mid-upload). Each download goes to a fresh, empty Hugging Face cache."""
 import json
 import os
 import re
+import shlex
+import shutil
 import socket
 import subprocess
 import sys
@@ -289,12 +291,41 @@ def test_unknown_repo_is_a_clear_error(hub, tmp_path):
 
 DOWNLOAD_ONLY = """
 import sys
-from lerobot_sd2ail.hub import HubError, download_dataset
+from lerobot_sd2ail.errors import SD2AILError
+from lerobot_sd2ail.hub import download_dataset
 try:
-    download_dataset(sys.argv[1])
-except HubError as e:
+    print(download_dataset(sys.argv[1]))
+except SD2AILError as e:
     sys.exit(f"error: {e}")
 """
+
+
+@pytest.mark.slow
+def test_a_dataset_download_uses_a_local_copy_and_never_writes_into_a_folder(synthesized, hub, hopper_demos,
+                                                                             tmp_path):
+    """$HF_LEROBOT_HOME/<id> is also synthesize's and record's default --root: a dataset there is used as it is (also
+    offline), a folder there that is no dataset is refused, and a download lands there whole."""
+    env, home = hub_env(hub, tmp_path / "hf"), tmp_path / "hf" / "lerobot"
+    fresh = run([sys.executable, "-c", DOWNLOAD_ONLY, SYNTH], env)
+    assert fresh.stdout.strip() == str(home / SYNTH)
+    downloaded = {k: v for k, v in local_files(home / SYNTH).items() if not k.startswith(".cache")}
+    assert downloaded.pop(".gitattributes") and downloaded == local_files(synthesized)
+    assert os.listdir(home / "user") == ["hopper-synth"]  # no partial download left beside it
+    kept = home / "user" / "kept"  # a local dataset under an id whose Hub copy differs
+    hub.repos[("dataset", "user/kept")] = hub.repo("dataset", SYNTH)
+    shutil.copytree(hopper_demos, kept)
+    before = local_files(kept)
+    for offline in ({}, {"HF_HUB_OFFLINE": "1"}):
+        assert run([sys.executable, "-c", DOWNLOAD_ONLY, "user/kept"], env | offline).stdout.strip() == str(kept)
+    assert local_files(kept) == before
+    (home / "user" / "other").mkdir()
+    (home / "user" / "other" / "notes.txt").write_text("mine")
+    hub.repos[("dataset", "user/other")] = hub.repo("dataset", SYNTH)
+    refused = run([sys.executable, "-c", DOWNLOAD_ONLY, "user/other"], env, check=False)
+    assert refused.returncode == 1 and error_line(refused) == (
+        f"error: {home / 'user' / 'other'} exists but is not a LeRobotDataset (no meta/info.json); move it away to "
+        "download user/other there")
+    assert local_files(home / "user" / "other") == {"notes.txt": b"mine"}
 
 
 V21_FIX = "convert it: python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id={repo}"
@@ -335,22 +366,25 @@ def test_synthesize_refuses_to_push_without_a_token_before_it_samples(pushed, hu
 @pytest.mark.slow
 def test_a_failed_first_push_leaves_no_repo_and_push_retries_it(pushed, hub, tmp_path):
     """The commit fails (HTTP 500): the new repo is deleted again, the dataset is kept, and `push` uploads it."""
-    root, repo_id = tmp_path / "retry", "user/retry"
+    root, repo_id = tmp_path / "my retry", "user/retry"  # a space the retry command must quote
     hub.fail_once("POST", f"/api/datasets/{repo_id}/commit/", 500)
     env = hub_env(hub, tmp_path / "hf")
     result = run([BIN / "lerobot-sd2ail", "synthesize", f"--policy.path={pushed[0] / 'checkpoints' / 'last'}",
-                  "--num-samples", "20", "--repo-id", repo_id, "--root", root, "--push-to-hub"], env, check=False)
+                  "--num-samples", "20", "--repo-id", repo_id, "--root", root, "--push-to-hub", "--private"], env,
+                 check=False)
     assert result.returncode == 1
     assert error_line(result) == (f"error: cannot push dataset {repo_id}: {hub.url} answered HTTP 500: emulated "
                                   f"failure of POST /api/datasets/{repo_id}/commit/main; the local files at {root} are "
-                                  f"intact; retry the upload with `lerobot-sd2ail push --root {root} --repo-id "
-                                  f"{repo_id}`")
+                                  f"intact; retry the upload with `lerobot-sd2ail push --root '{root}' --repo-id "
+                                  f"{repo_id} --private`")
     assert hub.repo("dataset", repo_id) is None and ("DELETE", "/api/repos/delete") in hub.requests
     written = local_files(root)
-    retry = run([BIN / "lerobot-sd2ail", "push", "--root", root, "--repo-id", repo_id], env)
+    hint = shlex.split(error_line(result).split("`")[1])  # the retry command exactly as printed
+    retry = run([BIN / hint[0], *hint[1:]], env)
     assert f"pushed 20 pseudo-experts of Hopper-v5 from {root} to the dataset {repo_id}" in retry.stdout
     remote = hub.files("dataset", repo_id)
     assert remote.pop(".gitattributes") and remote == written == local_files(root)
+    assert hub.repo("dataset", repo_id).private
     assert hub.repo("dataset", repo_id).tags == {"v3.0": hub.repo("dataset", repo_id).branches["main"]}
 
 

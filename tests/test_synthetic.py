@@ -143,7 +143,7 @@ def test_without_expert_dataset_synthesize_starts_from_the_checkpoints_own_exper
     absent = synthesize("absent")
     assert absent.returncode == 2 and not (tmp_path / "absent").exists()
     assert absent.stderr == (f"error: {bundled / 'sd2ail' / 'hopper'} was trained with synthesis_start=experts on "
-                             f"local/hopper_expert, which is not in {home} (cannot download dataset "
+                             f"local/hopper_expert, which is not a dataset in {home} (cannot download dataset "
                              "local/hopper_expert: HF_HUB_OFFLINE is set): pass --expert-dataset ROOT (the expert "
                              "frames to noise), or --start noise\n")
     shutil.copytree(bundled / "hopper_expert", home / "local" / "hopper_expert")
@@ -233,6 +233,41 @@ def test_a_policy_path_that_is_no_checkpoint_is_bad_input_not_a_hub_failure(tmp_
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         f"error: --policy.path {tmp_path / 'empty'} has no config.json (pass a pretrained_model folder)")
     assert not (tmp_path / "out").exists()
+
+
+NOT_A_POLICY = [  # {path}: the --policy.path folder
+    ('{"type": "sd2ail",', "{path}/config.json is not valid JSON (Expecting property name enclosed in double quotes: "
+                           "line 1 column 19 (char 18))"),
+    ('{"model_type": "bert"}', "--policy.path {path}: its config.json is not a LeRobot policy config (no 'type')"),
+    ('{"type": "bert"}', "--policy.path {path}: its config.json is not a policy config this lerobot reads (Couldn't "
+                         "find a choice class for 'bert' in <class 'lerobot.configs.policies.PreTrainedConfig'>)"),
+    ('{"type": "sd2ail", "old_field": 1}', "--policy.path {path}: its config.json is not a policy config this lerobot "
+                                           "reads (The fields `old_field` are not valid for SD2AILConfig)"),
+    ('{"type": "sd2ail", "discount": 2.0}', "discount must be a finite number in [0, 1], got 2.0"),
+]
+
+
+@pytest.mark.parametrize("config, problem", NOT_A_POLICY, ids=["json", "no-type", "unknown-type", "field", "range"])
+def test_a_config_json_that_is_not_a_policy_config_is_one_line(tmp_path: Path, capsys, config: str, problem: str):
+    folder = tmp_path / "ckpt"
+    folder.mkdir()
+    (folder / "config.json").write_text(config)
+    argv = ["synthesize", "--policy.path", str(folder), "--num-samples", "10", "--repo-id", "user/x",
+            "--root", str(tmp_path / "out")]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "error: " + problem.format(path=folder)
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_invalid_repo_id_is_refused_before_any_work(tmp_path: Path, capsys):
+    argv = ["synthesize", "--policy.path", str(tmp_path / "none"), "--num-samples", "10", "--repo-id",
+            "user/my experts", "--root", str(tmp_path / "out"), "--push-to-hub"]
+    with pytest.raises(SystemExit) as exited:
+        main(argv)
+    assert exited.value.code == 2 and not (tmp_path / "out").exists()
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(
+        "error: argument --repo-id: Repo id must use alphanumeric chars or '-', '_', '.', '--' and '..' are forbidden, "
+        "'-' and '.' cannot start or end the name, max length is 96: 'user/my experts'.")
 
 
 @pytest.mark.slow
