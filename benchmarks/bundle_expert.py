@@ -60,13 +60,18 @@ def measured_on() -> dict:
     return {"machine": machine(), "date": date.today().isoformat()}
 
 
-def candidate_arguments(description: str | None, name_help: str, record: str) -> argparse.ArgumentParser:
-    """The parser of a bundling script: the task, the bundle's name and the candidate checkpoints of one run."""
+def candidate_arguments(description: str | None, name_help: str, record: str,
+                        runs: bool = False) -> argparse.ArgumentParser:
+    """The parser of a bundling script: the task, the bundle's name and the candidate checkpoints of one run (`runs`:
+    of several, each `--train-dir` followed by its `--steps`)."""
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, help="Gymnasium id, e.g. Hopper-v5")
     p.add_argument("--name", required=True, help=f"short name: {name_help}")
-    p.add_argument("--train-dir", type=Path, required=True, help="the lerobot-train output directory of the run")
-    p.add_argument("--steps", type=int, nargs="+", required=True, help="candidate checkpoint steps")
+    each = {"action": "append"} if runs else {}
+    again = " (repeat it for another run, each with its --steps)" if runs else ""
+    p.add_argument("--train-dir", type=Path, required=True, **each,
+                   help=f"the lerobot-train output directory of the run{again}")
+    p.add_argument("--steps", type=int, nargs="+", required=True, help="candidate checkpoint steps", **each)
     p.add_argument("--selection", required=True, help=f"why these candidates (stored in {record})")
     return p
 

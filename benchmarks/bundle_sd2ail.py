@@ -6,8 +6,12 @@ copied (``train_config.json`` left out), with ``sd2ail_summary.json`` kept as th
 (``README.md``, from ``hub_cards/model_card.md``) and ``bundle.json`` (how it was trained, chosen and evaluated, and
 on which CPU and date).
 
+Candidates may come from several runs (e.g. the seeds of one benchmark): each `--train-dir` is followed by its
+`--steps`; `bundle.json` names the run of the kept checkpoint and of each rejected one.
+
 usage: python benchmarks/bundle_sd2ail.py --task Hopper-v5 --name hopper --train-dir <run>/train \
-           --steps 140000 150000 --selection "why these candidates" --command "the command that trained the run"
+           --steps 140000 150000 [--train-dir <other run>/train --steps 150000] --selection "why these candidates" \
+           --command "the command that trained the runs"
 """
 
 from __future__ import annotations
@@ -42,8 +46,8 @@ def evaluation_text(returns: list[float], command: str, measured: dict) -> str:
 
 
 def main() -> None:
-    p = candidate_arguments(__doc__, "data/sd2ail/<name>", "bundle.json")
-    p.add_argument("--command", required=True, help="the command that trained the run (stored in bundle.json)")
+    p = candidate_arguments(__doc__, "data/sd2ail/<name>", "bundle.json", runs=True)
+    p.add_argument("--command", required=True, help="the command that trained the runs (stored in bundle.json)")
     p.add_argument("--dataset-repo-id", default=None, help="the expert dataset's repo id, for the card")
     p.add_argument("--data", type=Path, default=DATA, help="output folder (default: the repository's data/)")
     p.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES)
@@ -52,13 +56,16 @@ def main() -> None:
     out = data / "sd2ail" / args.name
     if out.exists():
         p.error(f"{out} already exists; remove it (git rm -r) to re-bundle {args.name}")
-    candidates = {step: checkpoint_dir(args.train_dir, step) for step in args.steps}  # every step checked first
+    if len(args.steps) != len(args.train_dir):
+        p.error(f"{len(args.train_dir)} --train-dir but {len(args.steps)} --steps: give each run its own --steps")
+    candidates = {(str(run), step): checkpoint_dir(run, step)  # every step of every run checked first
+                  for run, steps in zip(args.train_dir, args.steps, strict=True) for step in steps}
 
     returns = {}
-    for step, ckpt in candidates.items():
-        returns[step] = evaluate(ckpt, args.task, args.eval_episodes)
-        print(f"{args.task} step {step}: {summary(returns[step])}", flush=True)
-    best = max(returns, key=lambda s: summary(returns[s])["mean"])
+    for (run, step), ckpt in candidates.items():
+        returns[run, step] = evaluate(ckpt, args.task, args.eval_episodes)
+        print(f"{args.task} {run} step {step}: {summary(returns[run, step])}", flush=True)
+    best = max(returns, key=lambda c: summary(returns[c])["mean"])
 
     copy_checkpoint(candidates[best], out)
 
@@ -73,15 +80,16 @@ def main() -> None:
         "task": args.task,
         "variant": policy.config.variant,
         "command": args.command,
-        "checkpoint_step": best,
+        "run": best[0],
+        "checkpoint_step": best[1],
         "selection": args.selection,
         "eval": {"command": eval_command, "episodes": args.eval_episodes, "returns": returns[best],
                  **summary(returns[best]), **measured},
-        "rejected": [{"checkpoint_step": s, **{f"eval_{k}": v for k, v in summary(r).items()}}
-                     for s, r in returns.items() if s != best],
+        "rejected": [{"run": run, "checkpoint_step": step, **{f"eval_{k}": v for k, v in summary(r).items()}}
+                     for (run, step), r in returns.items() if (run, step) != best],
     }
     (out / "bundle.json").write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"kept step {best}: eval {summary(returns[best])} -> {out}")
+    print(f"kept {best[0]} step {best[1]}: eval {summary(returns[best])} -> {out}")
 
 
 if __name__ == "__main__":

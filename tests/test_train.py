@@ -321,15 +321,21 @@ def test_bundle_sd2ail_keeps_the_best_candidate_with_its_card(trained: Path, tmp
     that carries the run's counters, tau and the kept evaluation; a second bundle of the same name is refused."""
     env = {**ENV, "PATH": f"{BIN}{os.pathsep}{ENV['PATH']}"}
     data = tmp_path / "data"
-    bundle = [sys.executable, str(BUNDLE_SD2AIL), "--task", "Hopper-v5", "--name", "tiny", "--train-dir", str(trained),
-              "--steps", "100", "200", "--selection", "test", "--command", "lerobot-train ...", "--data", str(data),
-              "--eval-episodes", "2", "--dataset-repo-id", DEMO_REPO_ID]
+    runs = ["--train-dir", str(trained), "--steps", "100", "--train-dir", str(trained), "--steps", "200"]  # two "runs"
+    bundle = [sys.executable, str(BUNDLE_SD2AIL), "--task", "Hopper-v5", "--name", "tiny", *runs, "--selection",
+              "test", "--command", "lerobot-train ...", "--data", str(data), "--eval-episodes", "2",
+              "--dataset-repo-id", DEMO_REPO_ID]
+    unpaired = [*bundle[:6], *runs[:2], *runs[4:], *bundle[6 + len(runs):]]  # --train-dir T --train-dir T --steps 200
+    unpaired = subprocess.run(unpaired, env=env, capture_output=True, text=True)
+    assert unpaired.returncode == 2 and "2 --train-dir but 1 --steps: give each run its own --steps" in unpaired.stderr
+    assert not data.exists()
     out = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
     kept = data / "sd2ail" / "tiny"
     meta = json.loads((kept / "bundle.json").read_text())
     (rejected,) = meta["rejected"]
     assert {meta["checkpoint_step"], rejected["checkpoint_step"]} == {100, 200}
+    assert meta["run"] == rejected["run"] == str(trained)
     assert meta["eval"]["mean"] >= rejected["eval_mean"] and len(meta["eval"]["returns"]) == 2
     assert meta["eval"]["mean"] == pytest.approx(np.mean(meta["eval"]["returns"]))
     (source,) = [d / "pretrained_model" for d in (trained / "checkpoints").iterdir()
