@@ -93,20 +93,17 @@ def hub_errors(action: str, local: Path | str | None = None) -> Iterator[None]:
 
 # ---------------------------------------------------------------- checkpoints
 def checkpoint_dir(spec: str) -> tuple[Path, str]:
-    """(local pretrained_model folder, a description) for a local checkpoint folder or a Hub model id."""
+    """(local pretrained_model folder, a description) for a local checkpoint folder or a Hub model id; its config.json
+    is read (and checked) by `read_policy_config`."""
     path = Path(spec)
     if path.is_dir():
         path = internals.policy_dir(path)
-        if not (path / "config.json").is_file():
-            raise CheckpointError(f"--policy.path {spec} has no config.json (pass a pretrained_model folder)")
         return path, str(path.resolve())
     try:
         with hub_errors(f"download model {spec}"):
             local = Path(snapshot_download(spec, repo_type="model", allow_patterns=["*.json", "*.safetensors", "*.md"]))
     except HFValidationError as e:
         raise CheckpointError(f"--policy.path {spec} is neither a local checkpoint folder nor a Hub model id") from e
-    if not (local / "config.json").is_file():
-        raise CheckpointError(f"--policy.path {spec}: the Hub model has no config.json (not a LeRobot policy)")
     return local, f"{spec}@{local.name}"
 
 
