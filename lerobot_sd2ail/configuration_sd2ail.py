@@ -25,6 +25,7 @@ INFERENCE_PRECISIONS = ("auto", "bfloat16", "float32")
 DISCRIMINATOR_TYPES = ("diffusion", "mlp")
 SYNTHESIS_STARTS = ("noise", "experts")
 BC_LOSSES = ("nll", "mse")
+EVAL_ACTORS = ("ema", "online")  # which actor acts in evaluation when actor_ema_tau > 0
 REWARD_FORMS = ("softplus", "logit")  # r = -log(1 - D) (paper); r = log D - log(1 - D) (AIRL's form)
 COMPILE_MIN_STEPS = 20_000  # compile_model=None compiles runs of at least this many lerobot-train --steps
 
@@ -43,7 +44,7 @@ INTERVALS = {
     "critic_lr": "(0, inf)", "temperature_lr": "[0, inf)", "discount": "[0, 1]", "polyak_tau": "(0, 1]",
     "init_temperature": "(0, inf)", "target_entropy_scale": "(-inf, inf)", "log_std_min": "(-inf, inf)",
     "log_std_max": "(-inf, inf)", "actor_mean_reg": "[0, inf)", "actor_log_std_reg": "[0, inf)",
-    "bc_weight": "[0, inf)", "obs_clip": "[0, inf)",
+    "bc_weight": "[0, inf)", "obs_clip": "[0, inf)", "actor_ema_tau": "[0, 1]",
 }
 BETAS = ("disc_betas", "sac_betas")  # Adam's (beta1, beta2), each in [0, 1)
 WIDTHS = ("actor_hidden_dims", "critic_hidden_dims")
@@ -193,6 +194,10 @@ class SD2AILConfig(PreTrainedConfig):
     sac_betas: tuple[float, float] = (0.25, 0.999)  # reference code; plain-SAC expert presets use (0.9, 0.999)
     discount: float = 0.99  # gamma
     polyak_tau: float = 0.005  # target networks: theta' <- tau theta + (1 - tau) theta'
+    # > 0 (a deviation): an average of the actor's weights, theta_bar <- tau theta + (1 - tau) theta_bar after every
+    # update, acts in evaluation (deterministic actions); the online actor still collects and is what SAC trains
+    actor_ema_tau: float = 0.0
+    eval_actor: str = "ema"  # with actor_ema_tau > 0: "ema" or "online" (evaluate the trained actor of the checkpoint)
     init_temperature: float = 0.2  # alpha_0, tuned automatically unless temperature_lr = 0
     target_entropy_scale: float = 0.5  # target entropy = -scale * |A| (reference: -|A|/2 on its log-density, which
     # is (|A| - 1) * log(2 pi) / 2 too high; docs/deviations.md gives the scale that matches it)
@@ -249,6 +254,11 @@ class SD2AILConfig(PreTrainedConfig):
         if self.fallen_tail_steps is not None and (self.fallen_tail_steps < 0 or not self.ignore_terminations):
             raise ConfigError(f"fallen_tail_steps must be >= 0 and needs ignore_terminations=true, got "
                               f"{self.fallen_tail_steps}")
+        if self.eval_actor not in EVAL_ACTORS:
+            raise ConfigError(f"eval_actor must be one of {EVAL_ACTORS}, got '{self.eval_actor}'")
+        if self.actor_ema_tau > 0 and self.behavior_cloning:
+            raise ConfigError("actor_ema_tau averages the SAC actor over its updates: the BC row (behavior_cloning) "
+                              "has none of them")
         if self.disc_inference_precision not in INFERENCE_PRECISIONS:
             raise ConfigError(
                 f"disc_inference_precision must be one of {INFERENCE_PRECISIONS}, got '{self.disc_inference_precision}'"

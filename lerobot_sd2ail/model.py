@@ -118,9 +118,11 @@ class SD2AILModel(PreTrainedPolicy):
     # ---------------------------------------------------------------- acting and scoring
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], deterministic: bool = True, **kwargs) -> Tensor:
-        """tanh(mean) action in the env's bounds (evaluation), or a ~ pi(.|s) if not `deterministic`."""
+        """tanh(mean) action in the env's bounds (evaluation; the actor average where actor_ema_tau > 0 and eval_actor
+        is "ema"), or a ~ pi(.|s) of the online actor if not `deterministic`."""
         obs = self.normalize_obs(batch[OBS_STATE])
-        action = self.sac.actor.deterministic(obs) if deterministic else self.sac.actor.sample(obs)[0]
+        actor = self.sac.acting_actor(deterministic, self.config.eval_actor)
+        action = actor.deterministic(obs) if deterministic else actor.sample(obs)[0]
         return self.to_env_action(action)
 
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

@@ -115,6 +115,7 @@ class SACSettings(Protocol):
     discount: float
     entropy_backup: bool
     polyak_tau: float
+    actor_ema_tau: float
     actor_mean_reg: float
     actor_log_std_reg: float
 
@@ -129,6 +130,8 @@ class SAC(nn.Module):
         )
         self.critic = TwinCritic(obs_dim, action_dim, config.critic_hidden_dims, layer_norm=config.critic_layer_norm)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_ema_tau = config.actor_ema_tau
+        self.actor_ema = copy.deepcopy(self.actor).requires_grad_(False) if config.actor_ema_tau > 0 else None
         self.log_alpha = nn.Parameter(torch.tensor(math.log(config.init_temperature)))
         self.target_entropy = -config.target_entropy_scale * action_dim
         self.discount = config.discount
@@ -163,5 +166,13 @@ class SAC(nn.Module):
 
     @torch.no_grad()
     def update_target(self) -> None:
-        """theta' <- tau theta + (1 - tau) theta'."""
+        """theta' <- tau theta + (1 - tau) theta' (critic targets), and the actor average theta_bar likewise."""
         torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.polyak_tau)
+        if self.actor_ema is not None:
+            torch._foreach_lerp_(list(self.actor_ema.parameters()), list(self.actor.parameters()), self.actor_ema_tau)
+
+    def acting_actor(self, deterministic: bool, eval_actor: str) -> TanhGaussianActor:
+        """The actor that acts: the weight average for deterministic actions when there is one and `eval_actor` is
+        "ema", else the online actor."""
+        use_ema = deterministic and self.actor_ema is not None and eval_actor == "ema"
+        return self.actor_ema if use_ema else self.actor

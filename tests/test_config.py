@@ -94,6 +94,10 @@ REFUSED = [
      "pseudo_seed_dataset needs pseudo-experts (a diffusion discriminator with use_pseudo_experts=true)"),
     ({"pseudo_export_repo_id": "user/x", "push_to_hub": False},
      "pseudo_export_repo_id is pushed with the model at the end of training: needs push_to_hub"),
+    ({"actor_ema_tau": 1.5}, "actor_ema_tau " + NUM.format("[0, 1]", 1.5)),
+    ({"eval_actor": "average"}, "eval_actor must be one of ('ema', 'online'), got 'average'"),
+    ({"actor_ema_tau": 0.01, "behavior_cloning": True},
+     "actor_ema_tau averages the SAC actor over its updates: the BC row (behavior_cloning) has none of them"),
     ({"repo_id": "user/my model"}, f"repo_id: Repo id must use alphanumeric chars{REPO_ID_RULES}: 'user/my model'."),
     ({"repo_id": "user/m", "pseudo_export_repo_id": "a/b/c"},
      "pseudo_export_repo_id: Repo id must be in the form 'repo_name' or 'namespace/repo_name': 'a/b/c'. Use "
@@ -113,7 +117,8 @@ ACCEPTED = [{"warmup_steps": 0}, {"log_freq": 0}, {"tau_init": 0.0}, {"tau_init"
             {"discount": 0.0}, {"discount": 1.0}, {"priority_eps": 1.0}, {"gradient_penalty_weight": 0.0},
             {"zeta": 0.0}, {"eta_start": 0.0, "eta_end": 0.0}, {"disc_betas": (0.0, 0.0)}, {"time_embed_dim": 2},
             {"eta_anneal_steps": None, "torch_threads": None}, {"target_entropy_scale": -3.0},
-            {"action_low": [-2.0, -1.0], "action_high": [2.0, 0.5]}, {"expert_episodes": [0]}]
+            {"action_low": [-2.0, -1.0], "action_high": [2.0, 0.5]}, {"expert_episodes": [0]},
+            {"actor_ema_tau": 0.0}, {"actor_ema_tau": 1.0}]
 
 
 @pytest.mark.parametrize("overrides", ACCEPTED, ids=[str(o) for o in ACCEPTED])

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import DEMO_REPO_ID
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 from lerobot.utils.constants import OBS_STATE
@@ -243,6 +244,48 @@ def test_temperature_lr_zero_keeps_alpha_fixed(hopper_demos):
     train_steps(fixed, 30)
     assert tuned.sac.alpha.item() != pytest.approx(0.1, rel=1e-6)
     assert fixed.sac.alpha.item() == pytest.approx(0.1, rel=1e-6)
+
+
+def test_the_actor_average_follows_every_update_and_acts_only_in_evaluation(hopper_demos, tmp_path):
+    tau = 0.1
+    policy = make(hopper_demos, actor_ema_tau=tau)
+    init = [p.detach().clone() for p in policy.sac.actor.parameters()]
+    assert all(torch.equal(p, q) for p, q in zip(policy.sac.actor_ema.parameters(), init, strict=True))
+    optimizer = torch.optim.Adam(policy.get_optim_params())
+    expected = init
+    for _ in range(30):
+        loss, _ = policy.forward({})
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+        if policy.online_run.did_update:  # theta_bar <- tau theta + (1 - tau) theta_bar after each update only
+            expected = [tau * p.detach() + (1 - tau) * e for p, e in zip(policy.sac.actor.parameters(), expected,
+                                                                          strict=True)]
+    assert policy.online_run.updates == 11  # the step collecting the 20th transition updates
+    for ema, e in zip(policy.sac.actor_ema.parameters(), expected, strict=True):
+        assert torch.allclose(ema, e, atol=1e-6)
+    assert not any(p.requires_grad for p in policy.sac.actor_ema.parameters())
+    assert not any(torch.equal(p, q) for p, q in zip(policy.sac.actor_ema.parameters(), policy.sac.actor.parameters(),
+                                                     strict=True))
+    obs = torch.randn(5, 11)
+    batch = {"observation.state": obs}
+    normalised = policy.normalize_obs(obs)
+    with torch.no_grad():
+        by_ema = policy.to_env_action(policy.sac.actor_ema.deterministic(normalised))
+        by_online = policy.to_env_action(policy.sac.actor.deterministic(normalised))
+    assert torch.equal(policy.select_action(batch), by_ema)
+    torch.manual_seed(4)
+    sampled = policy.select_action(batch, deterministic=False)
+    torch.manual_seed(4)
+    with torch.no_grad():
+        assert torch.equal(sampled, policy.to_env_action(policy.sac.actor.sample(normalised)[0]))  # online explores
+    policy.save_pretrained(tmp_path / "model")
+    loaded = SD2AILPolicy.from_pretrained(tmp_path / "model")
+    assert torch.equal(loaded.select_action(batch), by_ema)
+    as_lerobot_eval = PreTrainedConfig.from_pretrained(tmp_path / "model", cli_overrides=["--eval_actor=online"])
+    online = SD2AILPolicy.from_pretrained(tmp_path / "model", config=as_lerobot_eval)  # --policy.eval_actor=online
+    assert online.config.eval_actor == "online" and torch.equal(online.select_action(batch), by_online)
 
 
 def test_observation_statistics_come_from_the_selected_episodes_only(hopper_demos):

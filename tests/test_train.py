@@ -30,6 +30,7 @@ PROBE = Path(__file__).parent.parent / "benchmarks" / "probe_discriminator.py"
 BUNDLE = Path(__file__).parent.parent / "benchmarks" / "bundle_expert.py"
 BUNDLE_SD2AIL = Path(__file__).parent.parent / "benchmarks" / "bundle_sd2ail.py"
 FALLS = Path(__file__).parent.parent / "benchmarks" / "probe_falls.py"
+ACTOR_EMA = Path(__file__).parent.parent / "benchmarks" / "probe_actor_ema.py"
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
 TINY = [
     "--policy.type=sd2ail", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.warmup_steps=50",
@@ -56,7 +57,7 @@ def data_args(root: Path, episodes: str | None = "[0]") -> list[str]:
 def trained(hopper_demos, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("train") / "run"
     args = [*TINY, *data_args(hopper_demos), "--steps=200", "--save_freq=100", "--eval_freq=200",
-            "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}"]
+            "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.actor_ema_tau=0.05", f"--output_dir={out}"]
     result = train(args)
     log = result.stdout + result.stderr
     assert "1 expert trajectories" in log  # --dataset.episodes=[0] is what PEDR sees
@@ -161,6 +162,32 @@ def test_probe_falls_scores_what_an_episode_with_terminations_returns(trained: P
             assert probed["z_and_angle_there"] == pytest.approx(obs[:2].tolist())
         after = 1000 - probed["terminated_at"] if terminated else 0
         assert 0 <= probed["healthy_steps_after"] <= after
+
+
+@pytest.mark.slow
+def test_probe_actor_ema_scores_each_actor_of_the_checkpoint_on_the_same_episodes(trained: Path, tmp_path: Path):
+    """benchmarks/probe_actor_ema.py: per actor, the returns of the seeded deterministic episodes that actor plays
+    in a plain gym Hopper-v5 (the average by default, the online actor with eval_actor=online)."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    model = trained / "checkpoints" / "last" / "pretrained_model"
+    out = subprocess.run([sys.executable, str(ACTOR_EMA), "--checkpoints", str(model.resolve()), "--episodes", "2",
+                          "--seed", "7", "--out", str(tmp_path / "ema.json")],
+                         env=ENV, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-4000:]
+    probed = json.loads((tmp_path / "ema.json").read_text())["checkpoints"][0]
+    assert probed["step"] == 200
+    for actor in ("ema", "online"):
+        config = PreTrainedConfig.from_pretrained(model, cli_overrides=[f"--eval_actor={actor}"])
+        policy = SD2AILPolicy.from_pretrained(model, config=config)
+        expected = [plain_episode(policy, seed=7 + i)[0] for i in range(2)]
+        assert probed[actor]["returns"] == pytest.approx(expected, rel=1e-9), actor
+    state = load_file(str(model / "model.safetensors"))
+    assert not torch.equal(state["sac.actor_ema.head.weight"], state["sac.actor.head.weight"])
+    bad = subprocess.run([sys.executable, str(ACTOR_EMA), "--checkpoints", str(model / "missing"), "--out",
+                          str(tmp_path / "x.json")], env=ENV, capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "is not a checkpoint folder (no config.json)" in bad.stderr
+    assert not (tmp_path / "x.json").exists()
 
 
 @pytest.mark.slow
