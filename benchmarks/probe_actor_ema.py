@@ -1,10 +1,10 @@
 """The actor average against the online actor of the same checkpoints, on the same evaluation episodes.
 
 For a run trained with `--policy.actor_ema_tau` > 0, each checkpoint holds both the online actor θ (which collected
-and was trained) and its weight average θ̄ (which lerobot-train evaluated). Per checkpoint, `--episodes`
-deterministic episodes (episode i reset with seed `--seed` + i, as `lerobot-eval --seed` does) are scored for each
-actor with the env's terminations, as an evaluation scores them. The pairs share their episode seeds, so the
-difference is the actors' alone.
+and was trained) and its weight average θ̄ (which lerobot-train evaluated, unless the run set eval_actor=online).
+Per checkpoint, `--episodes` deterministic episodes (episode i reset with seed `--seed` + i, as `lerobot-eval --seed`
+does) are scored for each actor with the env's terminations, as an evaluation scores them. The pairs share their
+episode seeds, so the difference is the actors' alone.
 
 usage: python benchmarks/probe_actor_ema.py --checkpoints RUN/checkpoints/*/pretrained_model \
            --episodes 10 --seed 1000 --out actor_ema.json
@@ -30,7 +30,7 @@ def probe(checkpoint: Path, episodes: int, seed: int) -> dict:
     """Both actors' evaluation returns on episodes seed .. seed + episodes - 1."""
     policy = SD2AILPolicy.from_pretrained(checkpoint)
     policy.eval()
-    result: dict = {"checkpoint": relative(checkpoint), "step": int(checkpoint.parent.name)}
+    result: dict = {"checkpoint": relative(checkpoint), "step": int(checkpoint.parent.name)}  # checkpoints/<step>/
     for actor in EVAL_ACTORS:
         policy.config.eval_actor = actor  # select_action reads it at every call
         returns = [episode(policy, seed + i)["return_with_termination"] for i in range(episodes)]
@@ -45,7 +45,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
-    for checkpoint in args.checkpoints:
+    checkpoints = list(dict.fromkeys(c.resolve() for c in args.checkpoints))  # checkpoints/last is a link to a step
+    for checkpoint in checkpoints:
         if not (checkpoint / "config.json").is_file():
             p.error(f"{checkpoint} is not a checkpoint folder (no config.json)")
         if not checkpoint.parent.name.isdigit():
@@ -53,7 +54,7 @@ def main() -> None:
         if json.loads((checkpoint / "config.json").read_text()).get("actor_ema_tau", 0.0) <= 0:
             p.error(f"{checkpoint} was trained without --policy.actor_ema_tau: it holds no actor average")
     torch.set_num_threads(1)
-    results = sorted((probe(c, args.episodes, args.seed) for c in args.checkpoints), key=lambda r: r["step"])
+    results = sorted((probe(c, args.episodes, args.seed) for c in checkpoints), key=lambda r: r["step"])
     print("| step | actor average θ̄ | online actor θ |\n|---|---|---|")
     for r in results:
         print(f"| {r['step']} | {r['ema']['mean_return']:.1f} | {r['online']['mean_return']:.1f} |")

@@ -256,9 +256,6 @@ class SD2AILConfig(PreTrainedConfig):
                               f"{self.fallen_tail_steps}")
         if self.eval_actor not in EVAL_ACTORS:
             raise ConfigError(f"eval_actor must be one of {EVAL_ACTORS}, got '{self.eval_actor}'")
-        if self.actor_ema_tau > 0 and self.behavior_cloning:
-            raise ConfigError("actor_ema_tau averages the SAC actor over its updates: the BC row (behavior_cloning) "
-                              "has none of them")
         if self.disc_inference_precision not in INFERENCE_PRECISIONS:
             raise ConfigError(
                 f"disc_inference_precision must be one of {INFERENCE_PRECISIONS}, got '{self.disc_inference_precision}'"
@@ -270,6 +267,9 @@ class SD2AILConfig(PreTrainedConfig):
                               f"{getattr(mode, 'value', mode)}: SD2AIL normalises observations and maps actions "
                               "inside the model (see normalize_observations)")
         check_ranges(self)
+        if self.actor_ema_tau > 0 and self.behavior_cloning:
+            raise ConfigError("actor_ema_tau averages the SAC actor over its updates: the BC row (behavior_cloning) "
+                              "has none of them")
         pseudo_io = {"pseudo_seed_dataset": self.pseudo_seed_dataset, "pseudo_export": self.pseudo_export,
                      "pseudo_export_repo_id": self.pseudo_export_repo_id}
         if any(pseudo_io.values()) and not self.uses_pseudo_experts:

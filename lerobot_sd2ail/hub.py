@@ -49,7 +49,8 @@ SUMMARY_FILE = "sd2ail_summary.json"  # beside config.json in pretrained_model/ 
 TAU_CHUNK = 4096  # expert frames per all-T confidence pass when computing tau
 SWITCHES = ("use_pseudo_experts", "use_pedr", "discriminator_type", "reward_source", "behavior_cloning",
             "synthesis_start", "fallen_tail_steps", "bc_weight", "bc_loss", "entropy_backup", "temperature_lr",
-            "critic_layer_norm", "obs_clip", "normalize_observations", "reward_form", "actor_ema_tau")
+            "critic_layer_norm", "obs_clip", "normalize_observations", "reward_form", "actor_ema_tau",
+            "eval_actor")
 
 
 def _reason(e: BaseException, endpoint: str) -> str:
@@ -192,19 +193,28 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
     return root
 
 
+def _deterministic_actions(policy: TrainedPolicy) -> str:
+    """What acts in evaluation: tanh(mean) of the online actor, or of its weight average."""
+    cfg = policy.config
+    if cfg.actor_ema_tau > 0 and cfg.eval_actor == "ema":
+        return f"deterministic tanh(mean) actions of the actor's weight average (actor_ema_tau={cfg.actor_ema_tau:g})"
+    return "deterministic tanh(mean) actions"
+
+
 def _evaluation_text(policy: TrainedPolicy) -> str:
     ctx = policy.train_context
     info = internals.train_loop_eval_info()
+    actions = _deterministic_actions(policy)
     if info is None or ctx is None or not ctx.train_cfg.eval_freq or not info.get("per_task"):
-        return ("Not evaluated during training. Evaluate with the `lerobot-eval` command below (deterministic "
-                "tanh(mean) actions; lerobot-eval seeds episode i with `--seed` + i).")
+        return (f"Not evaluated during training. Evaluate with the `lerobot-eval` command below ({actions}; "
+                "lerobot-eval seeds episode i with `--seed` + i).")
     cfg = ctx.train_cfg
     returns = [r for task in info.get("per_task", []) for r in task["metrics"]["sum_rewards"]]
     step = cfg.steps // cfg.eval_freq * cfg.eval_freq
     seed = "unseeded" if cfg.seed is None else f"episode i reset with seed {cfg.seed} + i"
     return (f"Average return **{sum(returns) / len(returns):.2f}** over {synthetic.plural(len(returns), 'episode')} "
             f"(per episode: {', '.join(f'{r:.1f}' for r in returns)}). Protocol: lerobot-train's evaluation at step "
-            f"{step} on `{cfg.env.task}` with its own time limit, deterministic tanh(mean) actions, {seed}.")
+            f"{step} on `{cfg.env.task}` with its own time limit, {actions}, {seed}.")
 
 
 def render_model_card(policy: TrainedPolicy, dataset_repo_id: str | None, license: str | None,

@@ -8,6 +8,8 @@ layer (`learner.py`) computes one update from this class and an online run.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -23,6 +25,24 @@ from lerobot_sd2ail.errors import CheckpointError
 from lerobot_sd2ail.preflight import check_env_fits
 from lerobot_sd2ail.sac import SAC
 
+logger = logging.getLogger(__name__)
+ACTOR, ACTOR_AVERAGE = "sac.actor.", "sac.actor_ema."
+
+
+def fit_actor_average(state: dict[str, torch.Tensor], ema_tau: float, model_file: str) -> dict[str, torch.Tensor]:
+    """The checkpoint's state for a config whose actor_ema_tau differs from its training run's: a checkpoint without
+    an actor average starts one at its actor (theta_bar = theta); an average that the config does not keep is left
+    out (its online actor acts)."""
+    has_average = any(k.startswith(ACTOR_AVERAGE) for k in state)
+    if ema_tau > 0 and not has_average:
+        logger.info("sd2ail: %s holds no actor average; actor_ema_tau=%g starts it at the actor", model_file, ema_tau)
+        return {**state, **{ACTOR_AVERAGE + k[len(ACTOR):]: v.clone() for k, v in state.items()
+                            if k.startswith(ACTOR)}}
+    if ema_tau == 0 and has_average:
+        logger.info("sd2ail: actor_ema_tau=0 leaves out the actor average of %s: its online actor acts", model_file)
+        return {k: v for k, v in state.items() if not k.startswith(ACTOR_AVERAGE)}
+    return state
+
 
 def load_checked(model: PreTrainedPolicy, model_file: str, map_location: str) -> PreTrainedPolicy:
     """Strict loading: a corrupted file, non-finite weights, an env of other dims or another config's: one error."""
@@ -34,6 +54,7 @@ def load_checked(model: PreTrainedPolicy, model_file: str, map_location: str) ->
     if bad:
         raise CheckpointError(f"sd2ail checkpoint {model_file} has non-finite values in {bad[:5]}")
     check_env_fits(model.config, state, model_file)
+    state = fit_actor_average(state, model.config.actor_ema_tau, model_file)
     expected = model.state_dict()
     missing, unexpected = sorted(expected.keys() - state.keys()), sorted(state.keys() - expected.keys())
     shapes = [k for k in expected.keys() & state.keys() if expected[k].shape != state[k].shape]

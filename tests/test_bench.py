@@ -250,6 +250,19 @@ def test_train_arguments_lerobot_train_would_refuse_are_one_line_errors_before_a
     assert not out.exists()
 
 
+def test_a_switch_one_rows_command_refuses_fails_before_any_row_runs(hopper_demos, tmp_path, capsys):
+    """The actor average suits every row but BC's: the bc row's command is refused before the sd2ail row starts."""
+    out = tmp_path / "out"
+    argv = bench_argv(out, hopper_demos)
+    variants = argv.index("--variants")
+    argv[variants + 1 : variants + 1 + len(VARIANTS)] = ["sd2ail", "bc"]
+    assert main([*argv, "--policy.actor_ema_tau=0.01"]) == 2
+    err = capsys.readouterr().err
+    assert err == ("error: lerobot-train would refuse the arguments: actor_ema_tau averages the SAC actor over its "
+                   "updates: the BC row (behavior_cloning) has none of them\n")
+    assert not out.exists()
+
+
 def test_an_expert_dataset_with_corrupt_metadata_is_one_line_error(hopper_demos, tmp_path, capsys):
     demos = tmp_path / "demos"
     shutil.copytree(hopper_demos, demos)

@@ -251,8 +251,11 @@ def test_the_actor_average_follows_every_update_and_acts_only_in_evaluation(hopp
     policy = make(hopper_demos, actor_ema_tau=tau)
     init = [p.detach().clone() for p in policy.sac.actor.parameters()]
     assert all(torch.equal(p, q) for p, q in zip(policy.sac.actor_ema.parameters(), init, strict=True))
+    with torch.no_grad():  # an average away from theta: a lerp in the warm-up would move it
+        for p in policy.sac.actor_ema.parameters():
+            p.add_(1.0)
     optimizer = torch.optim.Adam(policy.get_optim_params())
-    expected = init
+    expected = [p.detach().clone() for p in policy.sac.actor_ema.parameters()]
     for _ in range(30):
         loss, _ = policy.forward({})
         optimizer.zero_grad()
@@ -286,6 +289,28 @@ def test_the_actor_average_follows_every_update_and_acts_only_in_evaluation(hopp
     as_lerobot_eval = PreTrainedConfig.from_pretrained(tmp_path / "model", cli_overrides=["--eval_actor=online"])
     online = SD2AILPolicy.from_pretrained(tmp_path / "model", config=as_lerobot_eval)  # --policy.eval_actor=online
     assert online.config.eval_actor == "online" and torch.equal(online.select_action(batch), by_online)
+
+
+def test_a_checkpoint_loads_into_a_config_that_keeps_or_drops_the_actor_average(hopper_demos, tmp_path):
+    """Fine-tuning across the switch: a checkpoint without an average starts one at its actor; a config without
+    actor_ema_tau leaves the checkpoint's average out and acts with its online actor."""
+    plain, averaged = make(hopper_demos), make(hopper_demos, actor_ema_tau=0.1)
+    with torch.no_grad():
+        for p in averaged.sac.actor_ema.parameters():
+            p.mul_(0.5)
+    plain.save_pretrained(tmp_path / "plain")
+    averaged.save_pretrained(tmp_path / "averaged")
+    batch = {"observation.state": torch.randn(4, 11)}
+    started = PreTrainedConfig.from_pretrained(tmp_path / "plain", cli_overrides=["--actor_ema_tau=0.01"])
+    started = SD2AILPolicy.from_pretrained(tmp_path / "plain", config=started)
+    for p, q in zip(started.sac.actor_ema.parameters(), plain.sac.actor.parameters(), strict=True):
+        assert torch.equal(p, q)
+    assert torch.equal(started.select_action(batch), plain.select_action(batch))
+    dropped = PreTrainedConfig.from_pretrained(tmp_path / "averaged", cli_overrides=["--actor_ema_tau=0"])
+    dropped = SD2AILPolicy.from_pretrained(tmp_path / "averaged", config=dropped)
+    assert dropped.sac.actor_ema is None
+    averaged.config.eval_actor = "online"
+    assert torch.equal(dropped.select_action(batch), averaged.select_action(batch))
 
 
 def test_observation_statistics_come_from_the_selected_episodes_only(hopper_demos):

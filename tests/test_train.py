@@ -171,19 +171,22 @@ def test_probe_actor_ema_scores_each_actor_of_the_checkpoint_on_the_same_episode
     from lerobot.configs.policies import PreTrainedConfig
 
     model = trained / "checkpoints" / "last" / "pretrained_model"
-    out = subprocess.run([sys.executable, str(ACTOR_EMA), "--checkpoints", str(model.resolve()), "--episodes", "2",
+    steps = sorted((trained / "checkpoints").glob("*/pretrained_model"))  # 000100, 000200 and last (-> 000200)
+    out = subprocess.run([sys.executable, str(ACTOR_EMA), "--checkpoints", *map(str, steps), "--episodes", "2",
                           "--seed", "7", "--out", str(tmp_path / "ema.json")],
                          env=ENV, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-4000:]
-    probed = json.loads((tmp_path / "ema.json").read_text())["checkpoints"][0]
-    assert probed["step"] == 200
+    report = json.loads((tmp_path / "ema.json").read_text())["checkpoints"]
+    assert [r["step"] for r in report] == [100, 200]
+    obs = {"observation.state": torch.randn(8, 11)}
+    actions = {}
     for actor in ("ema", "online"):
         config = PreTrainedConfig.from_pretrained(model, cli_overrides=[f"--eval_actor={actor}"])
         policy = SD2AILPolicy.from_pretrained(model, config=config)
         expected = [plain_episode(policy, seed=7 + i)[0] for i in range(2)]
-        assert probed[actor]["returns"] == pytest.approx(expected, rel=1e-9), actor
-    state = load_file(str(model / "model.safetensors"))
-    assert not torch.equal(state["sac.actor_ema.head.weight"], state["sac.actor.head.weight"])
+        assert report[1][actor]["returns"] == pytest.approx(expected, rel=1e-9), actor
+        actions[actor] = policy.select_action(obs)
+    assert not torch.allclose(actions["ema"], actions["online"], atol=1e-4)  # two actors, not one scored twice
     bad = subprocess.run([sys.executable, str(ACTOR_EMA), "--checkpoints", str(model / "missing"), "--out",
                           str(tmp_path / "x.json")], env=ENV, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "is not a checkpoint folder (no config.json)" in bad.stderr
@@ -383,6 +386,7 @@ def test_bundle_sd2ail_keeps_the_best_candidate_with_its_card(trained: Path, tmp
     assert {f.stat().st_mode & 0o777 for f in kept.iterdir()} == {0o666 & ~umask}  # not lerobot's private 0600
     assert meta["eval"]["machine"]["torch"] == torch.__version__
     assert 'SD2AILPolicy.from_pretrained("data/sd2ail/tiny")' in card and DEMO_REPO_ID in card
+    assert "| `--policy.actor_ema_tau` | `0.05` |" in card and "| `--policy.eval_actor` | `ema` |" in card
 
     again = subprocess.run(bundle, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode != 0 and "already exists" in again.stderr
@@ -402,12 +406,23 @@ def hopper_is_healthy(observations: np.ndarray) -> list[bool]:
 
 @pytest.mark.slow
 def test_resume_is_exact(hopper_demos, tmp_path: Path):
-    """A run resumed from its checkpoint at n of 2n steps == the uninterrupted run (weights, buffers, RNG streams),
-    with eta's horizon following --steps (the default); extending a run to other --steps warns that it does not."""
+    """A run resumed from its checkpoint at n of 2n steps == the uninterrupted run (weights, actor average, buffers,
+    RNG streams), with eta's horizon following --steps (the default); extending a run to other --steps warns that it
+    does not. The actor average changes nothing else of a run: without it, the same weights and buffers."""
     defaults = [a for a in TINY if not a.startswith("--policy.eta_anneal_steps=")]
-    common = [*defaults, *data_args(hopper_demos, "[0,2]"), "--save_freq=60"]
+    common = [*defaults, *data_args(hopper_demos, "[0,2]"), "--save_freq=60", "--policy.actor_ema_tau=0.05"]
     straight, resumed, extended = tmp_path / "straight", tmp_path / "resumed", tmp_path / "extended"
     train([*common, "--steps=120", f"--output_dir={straight}"])
+    without = tmp_path / "without_average"
+    train([*common[:-1], "--steps=120", "--save_freq=120", f"--output_dir={without}"])
+    a, b = (load_file(str(root / "checkpoints/000120/pretrained_model/model.safetensors"))
+            for root in (straight, without))
+    average = {k for k in a if k.startswith("sac.actor_ema.")}
+    assert average and a.keys() - b.keys() == average
+    assert all(torch.equal(b[k], a[k]) for k in b)
+    for part in ("buffers.safetensors", "state.json"):
+        assert (straight / "checkpoints/000120/sd2ail_state" / part).read_bytes() == (
+            without / "checkpoints/000120/sd2ail_state" / part).read_bytes(), part
     shutil.copytree(straight / "checkpoints" / "000060", resumed / "checkpoints" / "000060")  # stopped there
     config = resumed / "checkpoints" / "000060" / "pretrained_model" / "train_config.json"
     log = train([f"--config_path={config}", "--resume=true", f"--output_dir={resumed}"])
