@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -97,6 +98,11 @@ def read_minari(folder: Path) -> tuple[Trajectories, dict[str, Any]]:
     return _close_open_episodes(data), info
 
 
+def _env_name(env_id: str) -> str:
+    """A Gymnasium id without its namespace and version: 'mujoco/Hopper-v5' -> 'Hopper'."""
+    return re.sub(r"-v\d+$", "", env_id.rsplit("/", 1)[-1])
+
+
 def _env_id(env_spec: Any, metadata_files: list[Path]) -> str | None:
     """The env id in Minari's `env_spec` (a JSON string of gymnasium's EnvSpec), None when there is none."""
     if not env_spec:
@@ -129,6 +135,9 @@ def convert_dataset(
         data, info = read_minari(source) if source.is_dir() else (read_d4rl(source), {})
     except OSError as e:
         raise DatasetValidationError(f"cannot read {source} as HDF5: {e}") from e
+    recorded = info.get("env_id")
+    if recorded and _env_name(recorded) != _env_name(task):  # another version of the same env is allowed
+        raise DatasetValidationError(f"{source} was recorded on {recorded} (its env_spec), not on {task}")
     kept = list(range(len(data.lengths)))
     if keep_best is not None:
         if not 1 <= keep_best <= len(kept):

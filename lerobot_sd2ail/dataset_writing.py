@@ -1,7 +1,7 @@
 """Writing new LeRobotDatasets: output-folder checks, expert datasets, and a `LeRobotDataset.create` that cleans up.
 
-Nothing reaches disk before the arrays have passed `datasets.check_arrays`, and a failed write removes the folders it
-created.
+Nothing reaches disk before the arrays have passed `datasets.check_arrays`; a dataset is written beside its folder and
+moved there when complete, and a failed write removes the folders it created.
 """
 
 from __future__ import annotations
@@ -98,13 +98,15 @@ def write_expert_dataset(
                 dataset.add_frame({key: values[t] for key, values in columns.items()} | {"task": task})
             dataset.save_episode()
         dataset.finalize()
-        (root / METADATA_PATH).write_text(metadata_text)
+        (dataset.root / METADATA_PATH).write_text(metadata_text)
     return root
 
 
 @contextlib.contextmanager
 def new_lerobot_dataset(repo_id: str, fps: int, features: dict[str, dict], root: Path) -> Iterator[LeRobotDataset]:
-    """`LeRobotDataset.create` at the new folder `root`; if the block fails, the folders this created are removed.
+    """`LeRobotDataset.create` for the new folder `root`: the block writes into a hidden staging folder beside it
+    (`dataset.root`), which becomes `root` once the block is done, so a write killed at any point leaves no `root`. If
+    the block fails, the folders this created are removed.
 
     The block calls `finalize()` itself; LeRobot's progress bars and its stats warnings on bool / (1,) columns are off.
     """
@@ -112,15 +114,23 @@ def new_lerobot_dataset(repo_id: str, fps: int, features: dict[str, dict], root:
     while not created.parent.exists():
         created = created.parent
     dataset: LeRobotDataset | None = None
+    staging: Path | None = None
     try:
-        dataset = LeRobotDataset.create(repo_id, fps, features, root=root, use_videos=False)
+        root.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
+        dataset = LeRobotDataset.create(repo_id, fps, features, root=staging / root.name, use_videos=False)
         with SuppressProgressBars(), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # LeRobot's stats: bool -> uint8 histograms
             warnings.filterwarnings("ignore", "Conversion of an array with ndim > 0", DeprecationWarning)  # (1,) cells
             yield dataset
-    except BaseException:
+        if root.exists():
+            raise DatasetValidationError(f"output folder {root} appeared while writing; the dataset stays in {staging}")
+        (staging / root.name).rename(root)
+        staging.rmdir()
+    except BaseException as e:
         if dataset is not None:
             with contextlib.suppress(Exception):
                 dataset.finalize()  # LeRobot's buffered writers would re-create files when garbage-collected
-        shutil.rmtree(created, ignore_errors=True)
+        if not (isinstance(e, DatasetValidationError) and root.exists()):
+            shutil.rmtree(staging if created == root else created, ignore_errors=True)
         raise

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -179,7 +180,6 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
     if data is None:
         logger.info("sd2ail: the pseudo-expert buffer is empty; nothing exported to %s", root)
         return None
-    shutil.rmtree(root, ignore_errors=True)
     repo_id = policy.config.pseudo_export_repo_id or f"local/{policy.config.env_task}-pseudo-experts"
     provenance = {"generated_by": f"the pseudo-expert buffer of an SD2AIL run at lerobot-train step {summary['step']}",
                   "source": source, "step": summary["step"], "tau": summary.get("tau"),
@@ -187,8 +187,12 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
                   else "the run's real expert frames noised to step T",
                   "tau_source": "each update admitted D > mean D of its real-expert batch; this is the mean D of all "
                                 "real experts with the final weights"}
-    synthetic.write_pseudo_expert_dataset(data, repo_id, root, policy.config.env_task, policy.config.env_task_kwargs,
+    fresh = root.with_name(f".{root.name}.new")  # an earlier export stays until this one is complete
+    shutil.rmtree(fresh, ignore_errors=True)
+    synthetic.write_pseudo_expert_dataset(data, repo_id, fresh, policy.config.env_task, policy.config.env_task_kwargs,
                                           provenance)
+    shutil.rmtree(root, ignore_errors=True)
+    fresh.rename(root)
     logger.info("sd2ail: exported %d pseudo-experts to %s", len(data), root)
     return root
 
@@ -294,19 +298,19 @@ def check_can_push(what: str) -> None:
 
 
 def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
-    """Upload a local pseudo-expert LeRobotDataset (its README.md is the card) and tag LeRobot's codebase version.
+    """Upload a local pseudo-expert LeRobotDataset, its card rendered for `repo_id`, and tag LeRobot's codebase version.
 
     Like `LeRobotDataset.push_to_hub`, minus its `RepoCard.validate()` call, and with the tag on this upload's commit;
     stale remote data/meta files are deleted. A repo this call created is deleted again if the upload fails, so a
     failed first push leaves no empty repo (unless the Hub is unreachable by then; a warning says so).
     """
-    with hub_errors(f"push dataset {repo_id}", local=root):
+    with hub_errors(f"push dataset {repo_id}", local=root), _staged_with_card(root, repo_id) as staged:
         api = HfApi()
         created = _create_dataset_repo(api, repo_id, private)
         try:
-            commit = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=root,
+            commit = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=staged,
                                        commit_message="Upload SD2AIL pseudo-expert dataset",
-                                       ignore_patterns=["images/"], delete_patterns=["data/*", "meta/*"])
+                                       delete_patterns=["data/*", "meta/*"])
         except BaseException:
             if created:
                 _delete_new_repo(api, repo_id)
@@ -316,6 +320,25 @@ def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
         api.create_tag(repo_id, tag=CODEBASE_VERSION, revision=commit.oid, repo_type="dataset")
     logger.info("sd2ail: pushed %s to %s", root, commit.commit_url)
     return commit.oid
+
+
+@contextmanager
+def _staged_with_card(root: Path, repo_id: str) -> Iterator[Path]:
+    """The dataset's files (hard links where the file system allows, else copies; no images/) beside a README.md
+    card naming `repo_id`, in a temporary folder; `root` itself is left as it is."""
+    def link_or_copy(src: str, dst: str) -> None:
+        try:
+            os.link(src, dst)
+        except OSError:
+            shutil.copy2(src, dst)
+
+    card = str(synthetic.dataset_card_for(root, repo_id))
+    with tempfile.TemporaryDirectory(prefix="sd2ail-push-") as tmp:
+        staged = Path(tmp) / root.name
+        shutil.copytree(root, staged, copy_function=link_or_copy, ignore=shutil.ignore_patterns("images"))
+        (staged / "README.md").unlink(missing_ok=True)  # a link: writing through it would change root's card
+        (staged / "README.md").write_text(card)
+        yield staged
 
 
 def _create_dataset_repo(api: HfApi, repo_id: str, private: bool | None) -> bool:

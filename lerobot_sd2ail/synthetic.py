@@ -188,8 +188,8 @@ def write_pseudo_expert_dataset(
                            timestamp=(np.arange(size) / fps).astype(np.float32))
             dataset.save_episode(episode_data=episode)
         dataset.finalize()
-        (root / METADATA_PATH).write_text(metadata_text)
-        (root / "README.md").write_text(str(dataset_card(repo_id, metadata, obs_dim, act_dim)))
+        (dataset.root / METADATA_PATH).write_text(metadata_text)
+        (dataset.root / "README.md").write_text(str(dataset_card(repo_id, metadata, obs_dim, act_dim)))
     return root
 
 
@@ -215,6 +215,14 @@ def dataset_card(repo_id: str, metadata: dict[str, Any], obs_dim: int, act_dim: 
         confidence=f"{conf['min']:.4g} / {conf['mean']:.4g} / {conf['max']:.4g}",
         steps=f"{steps['min']} – {steps['max']}",
     )
+
+
+def dataset_card_for(root: Path, repo_id: str) -> DatasetCard:
+    """The card of the pseudo-expert dataset at `root` as the dataset `repo_id` (its README.md names the repo id it
+    was written with)."""
+    features = load_info(root)["features"]
+    return dataset_card(repo_id, read_sd2ail_metadata(root), features[OBS_STATE]["shape"][0],
+                        features[ACTION]["shape"][0])
 
 
 def read_pseudo_expert_dataset(root: Path, task: str, task_kwargs: dict | None = None) -> PseudoExperts:

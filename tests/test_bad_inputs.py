@@ -153,6 +153,8 @@ CLI_CASES = {
                                  "metadata.json is not valid JSON (Expecting property name enclosed in double quotes"),
     "minari env_spec not JSON": (lambda tmp: minari_with_metadata(tmp, json.dumps({"env_spec": "{bad"})), 2,
                                  "metadata.json: env_spec is not a JSON object (Expecting property name"),
+    "minari recorded on another env": (lambda tmp: minari_with_metadata(tmp, json.dumps(
+        {"env_spec": json.dumps({"id": "Walker2d-v5"})})), 2, "(its env_spec), not on Hopper-v5"),
     "keep-best names the source episode": (
         lambda tmp: [*d4rl(tmp, best_episode_out_of_bounds), "--keep-best", "1"], 2,
         "the worst at frame 5 of episode 2: action[0] = 5, bounds [-1, 1]"),

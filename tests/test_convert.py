@@ -1,5 +1,6 @@
 """`lerobot-sd2ail convert`: D4RL HDF5 files and Minari datasets to expert LeRobotDatasets, read back with LeRobot."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -64,6 +65,18 @@ def test_convert_minari(tmp_path: Path, capsys):
     source_info = read_sd2ail_metadata(tmp_path / "ds")["source"]
     assert source_info["type"] == "minari" and source_info["env_id"] == TASK
     assert source_info["dataset_id"] == "mujoco/hopper/test-v0"
+
+
+def test_convert_minari_of_another_version_of_the_task(tmp_path: Path, capsys):
+    """A Minari dataset recorded on Hopper-v4 converts for Hopper-v5 (same env, other version); its id is kept."""
+    source = write_minari(tmp_path / "hopper-v4", [minari_episode(5, 0), minari_episode(4, 1)])
+    meta_file = source / "data" / "metadata.json"
+    meta = json.loads(meta_file.read_text())
+    meta["env_spec"] = json.dumps({"id": "Hopper-v4"})
+    meta_file.write_text(json.dumps(meta))
+    code, _ = run_cli(["convert", "--source", str(source)] + output_args(tmp_path / "ds"), capsys)
+    assert code == 0
+    assert read_sd2ail_metadata(tmp_path / "ds")["source"]["env_id"] == "Hopper-v4"
 
 
 def test_convert_clips_out_of_bounds_actions_only_when_asked(tmp_path: Path, capsys):

@@ -1,7 +1,10 @@
 """record / validate / load expert LeRobotDatasets and bad CLI input, through the real CLI and LeRobot API."""
 
 import gc
+import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -21,6 +24,7 @@ from lerobot_sd2ail.datasets import (
     Trajectories,
     check_arrays,
     data_format,
+    is_lerobot_dataset,
     load_expert_arrays,
     read_sd2ail_metadata,
     validate_expert_dataset,
@@ -291,6 +295,45 @@ def test_interrupted_write_removes_only_what_it_created(tmp_path: Path):
         signal.signal(signal.SIGALRM, previous)
     gc.collect()  # LeRobot's writers flush buffered metadata when collected
     assert list(tmp_path.iterdir()) == []
+
+
+KILLED_WRITE = """
+import os, signal, sys
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot_sd2ail.datasets import Trajectories
+from lerobot_sd2ail.dataset_writing import write_expert_dataset
+
+saved = LeRobotDataset.save_episode
+def save_then_die(self, *args, **kwargs):
+    saved(self, *args, **kwargs)
+    if self.meta.total_episodes == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+LeRobotDataset.save_episode = save_then_die
+n = 400
+data = Trajectories(np.zeros((n, 11)), np.zeros((n, 3)), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool),
+                    np.full(4, n // 4))
+write_expert_dataset(data, "local/killed", sys.argv[1], "Hopper-v5")
+"""
+
+
+def test_a_write_killed_midway_leaves_no_dataset_at_its_folder(tmp_path: Path):
+    """SIGKILL after 2 of 4 episodes (no cleanup runs): the folder does not exist, nothing there passes for a dataset,
+    and the same --root can be written afterwards; a complete write lands with every file."""
+    root = tmp_path / "ds"
+    killed = subprocess.run([sys.executable, "-c", KILLED_WRITE, str(root)], capture_output=True, text=True,
+                            timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    assert not root.exists()
+    (staging,) = tmp_path.iterdir()  # the partial write, hidden beside the folder
+    assert staging.name.startswith(".ds.partial-") and not is_lerobot_dataset(staging)
+    frames_ = 40
+    data = Trajectories(np.zeros((frames_, 11)), np.zeros((frames_, 3)), np.zeros(frames_), np.zeros(frames_, bool),
+                        np.zeros(frames_, bool), np.full(2, frames_ // 2))
+    write_expert_dataset(data, REPO_ID, root, TASK)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [staging.name, "ds"]
+    assert read_sd2ail_metadata(root)["episode_lengths"] == [20, 20]
+    assert LeRobotDataset(REPO_ID, root=root).num_frames == frames_
 
 
 def strong_noisy_policy(observation: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
 from lerobot_sd2ail.synthetic import (
     UNKNOWN_STEP,
     PseudoExperts,
+    dataset_card_for,
     read_pseudo_expert_dataset,
     write_pseudo_expert_dataset,
 )
@@ -219,6 +220,20 @@ def test_synthesize_from_a_hub_id_and_push(synthesized, hub):
                  f"{meta['candidates']} → 300", "| `generated_at_step` (min – max) | 80 – 80 |", f'("{SYNTH}")'):
         assert text in card, text
     assert "{{" not in card
+
+
+@pytest.mark.slow
+def test_push_under_another_repo_id_uploads_a_card_that_names_it(synthesized, hub, tmp_path):
+    """`push --repo-id` of a dataset written as another id: the card on the Hub names the pushed id (how to load it,
+    how to seed a run with it); every other file is the local one, and the local card is untouched."""
+    local_card = (synthesized / "README.md").read_bytes()
+    run([BIN / "lerobot-sd2ail", "push", "--root", synthesized, "--repo-id", "user/renamed"], hub_env(hub, tmp_path))
+    remote = hub.files("dataset", "user/renamed")
+    card = remote.pop("README.md").decode()
+    assert '("user/renamed")' in card and SYNTH not in card
+    local = local_files(synthesized)
+    assert local.pop("README.md") == local_card and remote.pop(".gitattributes") and remote == local
+    assert card == str(dataset_card_for(synthesized, "user/renamed"))
 
 
 @pytest.mark.slow
