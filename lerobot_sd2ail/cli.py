@@ -41,6 +41,13 @@ def _json_object(text: str) -> dict:
         raise argparse.ArgumentTypeError(f"not valid JSON ({e})") from e
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"expected a JSON object, got {text}")
+    if "max_episode_steps" in value:
+        raise argparse.ArgumentTypeError("max_episode_steps is gym.make's time limit, not a task kwarg (record takes "
+                                         "--max-steps)")
+    nested = [k for k, v in value.items() if not isinstance(v, (bool, int, float, str))]
+    if nested:
+        raise argparse.ArgumentTypeError(f"task kwargs are numbers, booleans or strings; {nested[0]} is "
+                                         f"{json.dumps(value[nested[0]])}")
     return value
 
 

@@ -145,6 +145,11 @@ CLI_CASES = {
     "actions 5x out of bounds": (lambda tmp: d4rl(tmp, strong_actions), 2, f"error: {worst_action()}"),
     "unknown task": (lambda tmp: [*d4rl(tmp), "--task", "Hopperr-v5"], 2,
                      "error: unknown task 'Hopperr-v5': not a registered Gymnasium environment"),
+    "task kwargs with a list": (lambda tmp: [*d4rl(tmp), "--task-kwargs", '{"healthy_z_range": [0.7, 2.0]}'], 2,
+                                "argument --task-kwargs: task kwargs are numbers, booleans or strings; "
+                                "healthy_z_range is [0.7, 2.0]"),
+    "task kwargs with a time limit": (lambda tmp: [*d4rl(tmp), "--task-kwargs", '{"max_episode_steps": 50}'], 2,
+                                      "argument --task-kwargs: max_episode_steps is gym.make's time limit"),
     "bad task kwargs": (lambda tmp: [*d4rl(tmp), "--task-kwargs", '{"bogus": 1}'], 2,
                         "error: Hopper-v5 does not accept task kwargs {'bogus': 1}"),
     "unknown task, before the source is read": (not_hdf5, 2,
