@@ -177,6 +177,8 @@ def run_synthesize(args: argparse.Namespace) -> int:
 
     root = _output_root(args)
     check_new_root(root)
+    if args.private and not args.push_to_hub:
+        raise InputError("--private is the visibility of the Hub repo: it needs --push-to-hub")
     if args.push_to_hub:  # before the sampling, not after it
         hub.check_can_push(f"--push-to-hub {args.repo_id}")
     if args.start == "noise":  # before the checkpoint is loaded (or downloaded)
@@ -212,7 +214,7 @@ def run_synthesize(args: argparse.Namespace) -> int:
           f"{passed / minutes:.0f} admitted/min")
     if args.push_to_hub:
         try:
-            hub.push_dataset(root, args.repo_id, args.private)
+            hub.push_dataset(root, args.repo_id, args.private or None)  # None: the namespace's default visibility
         except hub.HubError as e:
             retry = ["lerobot-sd2ail", "push", "--root", str(root), "--repo-id", args.repo_id]
             retry += ["--private"] if args.private else []
@@ -301,7 +303,7 @@ def run_push(args: argparse.Namespace) -> int:
         raise DatasetValidationError(f"{root} is not an SD2AIL pseudo-expert dataset (one written by `lerobot-sd2ail "
                                      "synthesize` or --policy.pseudo_export)")
     data = synthetic.read_pseudo_expert_dataset(root, recorded["task"], recorded.get("task_kwargs"))
-    hub.push_dataset(root, args.repo_id, args.private)
+    hub.push_dataset(root, args.repo_id, args.private or None)
     print(f"pushed {len(data)} pseudo-experts of {recorded['task']} from {root} to the dataset {args.repo_id}")
     return 0
 

@@ -198,6 +198,8 @@ CLI_CASES = {
                         "sd2ail_summary.json is not valid JSON (Expecting property name enclosed in double quotes"),
     "push while offline": (synthesize("--push-to-hub"), 2,  # the tests run with HF_HUB_OFFLINE=1
                            "error: --push-to-hub test/synth: HF_HUB_OFFLINE is set, so nothing can be pushed"),
+    "private without push": (synthesize("--private"), 2,
+                             "error: --private is the visibility of the Hub repo: it needs --push-to-hub"),
     "tau nan": (synthesize("--tau", "nan"), 2, f"{TAU}nan"),
     "tau -5": (synthesize("--tau", "-5"), 2, f"{TAU}-5"),
     "tau 0": (synthesize("--tau", "0"), 2, f"{TAU}0"),
