@@ -285,9 +285,13 @@ def validate_expert_dataset(
     files = sorted(str(p) for p in (root / "data").glob("*/*.parquet"))
     if not files:
         raise DatasetValidationError(f"{root} has no data files (data/*/*.parquet)")
-    table = pads.dataset(files, format="parquet").to_table(
-        columns=[OBS_STATE, ACTION, "episode_index"], filter=pads.field("episode_index").isin(selected)
-    )
+    try:
+        table = pads.dataset(files, format="parquet").to_table(
+            columns=[OBS_STATE, ACTION, "episode_index"], filter=pads.field("episode_index").isin(selected)
+        )
+    except (pa.ArrowException, OSError) as e:  # a truncated or corrupt parquet file
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DatasetValidationError(f"{root} has a data file that cannot be read ({reason})") from None
     episode_index = table_column(table, "episode_index").astype(np.int64)
     if np.any(np.diff(episode_index) < 0):
         raise DatasetValidationError(f"{root} frames are not ordered by episode")

@@ -2,6 +2,7 @@
 
 import gc
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -163,6 +164,18 @@ def foreign_dataset(root: Path, features: dict) -> Path:
     dataset.save_episode()
     dataset.finalize()
     return root
+
+
+def test_a_truncated_data_file_is_one_error_naming_the_dataset(recorded: Path, tmp_path: Path):
+    """A parquet file cut short (a copy gone wrong, a full disk): validation names the dataset in one line."""
+    root = tmp_path / "cut"
+    shutil.copytree(recorded, root)
+    (data_file,) = (root / "data").glob("*/*.parquet")
+    data_file.write_bytes(data_file.read_bytes()[: data_file.stat().st_size // 2])
+    with pytest.raises(DatasetValidationError) as raised:
+        validate_expert_dataset(root)
+    message = str(raised.value)
+    assert message.startswith(f"{root} has a data file that cannot be read (") and "\n" not in message
 
 
 def test_validate_foreign_datasets(tmp_path: Path):
