@@ -12,14 +12,13 @@ usage: python benchmarks/probe_actor_ema.py --checkpoints RUN/checkpoints/*/pret
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 from pathlib import Path
 
 import torch
 from bundle_expert import measured_on
-from probe_falls import episode
+from probe_falls import checkpoints_parser, episode
 
 from lerobot_sd2ail.bench import relative
 from lerobot_sd2ail.configuration_sd2ail import EVAL_ACTORS
@@ -39,11 +38,7 @@ def probe(checkpoint: Path, episodes: int, seed: int) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoints", type=Path, nargs="+", required=True, help="pretrained_model folders")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
-    p.add_argument("--out", type=Path, required=True)
+    p = checkpoints_parser(__doc__)
     args = p.parse_args()
     checkpoints = list(dict.fromkeys(c.resolve() for c in args.checkpoints))  # checkpoints/last is a link to a step
     for checkpoint in checkpoints:

@@ -73,12 +73,18 @@ def probe(checkpoint: Path, episodes: int, seed: int) -> dict:
     }
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def checkpoints_parser(doc: str) -> argparse.ArgumentParser:
+    """The arguments of a probe over checkpoints' seeded evaluation episodes (`doc`: the probe's docstring)."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     p.add_argument("--checkpoints", type=Path, nargs="+", required=True, help="pretrained_model folders")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
     p.add_argument("--out", type=Path, required=True)
+    return p
+
+
+def main() -> None:
+    p = checkpoints_parser(__doc__)
     args = p.parse_args()
     missing = [c for c in args.checkpoints if not (c / "config.json").is_file()]
     if missing:
