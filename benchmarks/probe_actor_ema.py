@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 from bundle_expert import measured_on
-from probe_falls import checkpoints_parser, episode
+from probe_falls import checkpoints_parser, episode, unique_checkpoints
 
 from lerobot_sd2ail.bench import relative
 from lerobot_sd2ail.configuration_sd2ail import EVAL_ACTORS
@@ -40,7 +40,7 @@ def probe(checkpoint: Path, episodes: int, seed: int) -> dict:
 def main() -> None:
     p = checkpoints_parser(__doc__)
     args = p.parse_args()
-    checkpoints = list(dict.fromkeys(c.resolve() for c in args.checkpoints))  # checkpoints/last is a link to a step
+    checkpoints = unique_checkpoints(args.checkpoints)
     for checkpoint in checkpoints:
         if not (checkpoint / "config.json").is_file():
             p.error(f"{checkpoint} is not a checkpoint folder (no config.json)")

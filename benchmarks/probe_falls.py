@@ -83,9 +83,15 @@ def checkpoints_parser(doc: str) -> argparse.ArgumentParser:
     return p
 
 
+def unique_checkpoints(paths: list[Path]) -> list[Path]:
+    """The checkpoint folders once each, resolved (checkpoints/last is a link to a step's folder)."""
+    return list(dict.fromkeys(path.resolve() for path in paths))
+
+
 def main() -> None:
     p = checkpoints_parser(__doc__)
     args = p.parse_args()
+    args.checkpoints = unique_checkpoints(args.checkpoints)
     missing = [c for c in args.checkpoints if not (c / "config.json").is_file()]
     if missing:
         p.error(f"{missing[0]} is not a checkpoint folder (no config.json)")

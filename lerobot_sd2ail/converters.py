@@ -136,7 +136,8 @@ def convert_dataset(
     except OSError as e:
         raise DatasetValidationError(f"cannot read {source} as HDF5: {e}") from e
     recorded = info.get("env_id")
-    if recorded and _env_name(recorded) != _env_name(task):  # another version of the same env is allowed
+    # another version of the same env is allowed
+    if isinstance(recorded, str) and recorded and _env_name(recorded) != _env_name(task):
         raise DatasetValidationError(f"{source} was recorded on {recorded} (its env_spec), not on {task}")
     kept = list(range(len(data.lengths)))
     if keep_best is not None:

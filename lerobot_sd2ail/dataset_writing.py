@@ -115,6 +115,7 @@ def new_lerobot_dataset(repo_id: str, fps: int, features: dict[str, dict], root:
         created = created.parent
     dataset: LeRobotDataset | None = None
     staging: Path | None = None
+    taken = False  # another writer made `root` meanwhile: keep the staged dataset
     try:
         root.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
@@ -124,13 +125,14 @@ def new_lerobot_dataset(repo_id: str, fps: int, features: dict[str, dict], root:
             warnings.filterwarnings("ignore", "Conversion of an array with ndim > 0", DeprecationWarning)  # (1,) cells
             yield dataset
         if root.exists():
+            taken = True
             raise DatasetValidationError(f"output folder {root} appeared while writing; the dataset stays in {staging}")
         (staging / root.name).rename(root)
         staging.rmdir()
-    except BaseException as e:
+    except BaseException:
         if dataset is not None:
             with contextlib.suppress(Exception):
                 dataset.finalize()  # LeRobot's buffered writers would re-create files when garbage-collected
-        if not (isinstance(e, DatasetValidationError) and root.exists()):
+        if not taken:
             shutil.rmtree(staging if created == root else created, ignore_errors=True)
         raise

@@ -191,8 +191,12 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
     shutil.rmtree(fresh, ignore_errors=True)
     synthetic.write_pseudo_expert_dataset(data, repo_id, fresh, policy.config.env_task, policy.config.env_task_kwargs,
                                           provenance)
-    shutil.rmtree(root, ignore_errors=True)
+    earlier = root.with_name(f".{root.name}.old")
+    shutil.rmtree(earlier, ignore_errors=True)
+    if root.exists():
+        root.rename(earlier)
     fresh.rename(root)
+    shutil.rmtree(earlier, ignore_errors=True)
     logger.info("sd2ail: exported %d pseudo-experts to %s", len(data), root)
     return root
 
@@ -334,7 +338,7 @@ def _staged_with_card(root: Path, repo_id: str) -> Iterator[Path]:
 
     card = str(synthetic.dataset_card_for(root, repo_id))
     with tempfile.TemporaryDirectory(prefix="sd2ail-push-") as tmp:
-        staged = Path(tmp) / root.name
+        staged = Path(tmp) / "dataset"  # not root.name: "" for `--root .`
         shutil.copytree(root, staged, copy_function=link_or_copy, ignore=shutil.ignore_patterns("images"))
         (staged / "README.md").unlink(missing_ok=True)  # a link: writing through it would change root's card
         (staged / "README.md").write_text(card)

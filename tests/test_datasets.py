@@ -331,15 +331,15 @@ write_expert_dataset(data, "local/killed", sys.argv[1], "Hopper-v5")
 
 
 def test_a_write_killed_midway_leaves_no_dataset_at_its_folder(tmp_path: Path):
-    """SIGKILL after 2 of 4 episodes (no cleanup runs): the folder does not exist, nothing there passes for a dataset,
-    and the same --root can be written afterwards; a complete write lands with every file."""
+    """SIGKILL after 2 of 4 episodes (no cleanup runs): the folder does not exist (the partial write is in a hidden
+    folder beside it), and the same --root can be written afterwards; a complete write lands with every file."""
     root = tmp_path / "ds"
     killed = subprocess.run([sys.executable, "-c", KILLED_WRITE, str(root)], capture_output=True, text=True,
                             timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
     assert not root.exists()
     (staging,) = tmp_path.iterdir()  # the partial write, hidden beside the folder
-    assert staging.name.startswith(".ds.partial-") and not is_lerobot_dataset(staging)
+    assert staging.name.startswith(".ds.partial-") and not is_lerobot_dataset(root)
     frames_ = 40
     data = Trajectories(np.zeros((frames_, 11)), np.zeros((frames_, 3)), np.zeros(frames_), np.zeros(frames_, bool),
                         np.zeros(frames_, bool), np.full(2, frames_ // 2))

@@ -224,10 +224,12 @@ def test_synthesize_from_a_hub_id_and_push(synthesized, hub):
 
 @pytest.mark.slow
 def test_push_under_another_repo_id_uploads_a_card_that_names_it(synthesized, hub, tmp_path):
-    """`push --repo-id` of a dataset written as another id: the card on the Hub names the pushed id (how to load it,
-    how to seed a run with it); every other file is the local one, and the local card is untouched."""
+    """`push --root . --repo-id` of a dataset written as another id: the card on the Hub names the pushed id (how to
+    load it, how to seed a run with it); every other file is the local one, and the local card is untouched."""
     local_card = (synthesized / "README.md").read_bytes()
-    run([BIN / "lerobot-sd2ail", "push", "--root", synthesized, "--repo-id", "user/renamed"], hub_env(hub, tmp_path))
+    pushed = subprocess.run([str(BIN / "lerobot-sd2ail"), "push", "--root", ".", "--repo-id", "user/renamed"],
+                            env=hub_env(hub, tmp_path), cwd=synthesized, capture_output=True, text=True, timeout=600)
+    assert pushed.returncode == 0, pushed.stderr[-3000:]
     remote = hub.files("dataset", "user/renamed")
     card = remote.pop("README.md").decode()
     assert '("user/renamed")' in card and SYNTH not in card
