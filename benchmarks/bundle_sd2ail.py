@@ -33,7 +33,8 @@ from bundle_expert import (
 )
 
 from lerobot_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.hub import read_summary, render_model_card
+from lerobot_sd2ail.hub import read_summary
+from lerobot_sd2ail.model_card import render_model_card
 
 
 def evaluation_text(returns: list[float], command: str, measured: dict) -> str:

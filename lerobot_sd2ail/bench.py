@@ -21,13 +21,14 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable
+from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_sd2ail import internals
+from lerobot_sd2ail.atomic_files import write_atomic
 from lerobot_sd2ail.bench_inputs import (
     RESULTS_FILE,
     TASKS,
@@ -294,49 +295,39 @@ class Bench:
                         if not self.finish(run, proc.returncode, lock, interrupted=False):
                             failed.append(run)
         except BaseException:
-            for proc, _ in active.values():
-                proc.send_signal(signal.SIGTERM)  # the policy finishes its update, writes a checkpoint, exits
-            for run, (proc, lock) in active.items():
-                self.finish(run, proc.wait(), lock, interrupted=True)
+            self.stop(active)
             raise
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         return failed
 
+    def stop(self, active: dict[Run, tuple[subprocess.Popen, int]]) -> None:
+        """SIGTERM to each live run (it finishes its update, writes a checkpoint, exits), recorded as interrupted once
+        it has exited; another Ctrl-C, SIGTERM or SIGHUP meanwhile only says that the runs are stopping."""
+        live = dict(active)
+
+        def still_stopping(signum: int, frame: object) -> None:
+            with suppress(OSError):  # no terminal left (SIGHUP): stopping goes on
+                print(f"stopping: waiting for {len(live)} run(s) to write their checkpoints (SIGKILL stops without)",
+                      file=sys.stderr, flush=True)
+
+        held = {sig: signal.signal(sig, still_stopping) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+        try:
+            for proc, _ in live.values():
+                proc.send_signal(signal.SIGTERM)
+            for run, (proc, lock) in active.items():
+                self.finish(run, proc.wait(), lock, interrupted=True)
+                del live[run]
+        finally:
+            for sig, handler in held.items():
+                signal.signal(sig, handler)
+
 
 def attempt(record: dict) -> dict:
     """What a run record keeps of an earlier attempt of the run: its launches, how it ended, its evaluations and
     logged metrics."""
     return {key: record.get(key) for key in ("launches", "status", "evals", "analysis")}
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` through a temporary file of its own beside it, flushed to disk before it replaces
-    `path`: an interrupted write, a concurrent writer or a power loss leaves the old file or the new one whole."""
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    partial = Path(name)
-    try:
-        with os.fdopen(fd, "w") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.chmod(partial, 0o666 & ~_umask())  # mkstemp's 0600, else: the mode a plain open() would give
-        os.replace(partial, path)
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
-    directory = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(directory)  # the rename itself
-    finally:
-        os.close(directory)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def _lerobot_train() -> str:

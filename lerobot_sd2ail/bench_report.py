@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_sd2ail import analysis
-from lerobot_sd2ail.bench import LOG_FILE, Bench, Run, portable, relative, write_atomic
+from lerobot_sd2ail.atomic_files import write_atomic
+from lerobot_sd2ail.bench import LOG_FILE, Bench, Run, portable, relative
 from lerobot_sd2ail.bench_inputs import RESULTS_FILE, TASKS, BenchError
 
 TABLE = "table.md"

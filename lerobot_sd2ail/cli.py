@@ -29,6 +29,7 @@ from lerobot_sd2ail.datasets import (
     DatasetValidationError,
     read_sd2ail_metadata,
 )
+from lerobot_sd2ail.envs import time_limit_in
 from lerobot_sd2ail.errors import CheckpointError, InputError, plugin_error_in_chain
 from lerobot_sd2ail.process import tune_allocator
 from lerobot_sd2ail.recording import load_policy, rollout
@@ -41,9 +42,8 @@ def _json_object(text: str) -> dict:
         raise argparse.ArgumentTypeError(f"not valid JSON ({e})") from e
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"expected a JSON object, got {text}")
-    if "max_episode_steps" in value:
-        raise argparse.ArgumentTypeError("max_episode_steps is gym.make's time limit, not a task kwarg (record takes "
-                                         "--max-steps)")
+    if problem := time_limit_in(value, "record takes --max-steps"):
+        raise argparse.ArgumentTypeError(problem)
     nested = [k for k, v in value.items() if not isinstance(v, (bool, int, float, str))]
     if nested:
         raise argparse.ArgumentTypeError(f"task kwargs are numbers, booleans or strings; {nested[0]} is "
@@ -180,7 +180,7 @@ def run_synthesize(args: argparse.Namespace) -> int:
     if args.private and not args.push_to_hub:
         raise InputError("--private is the visibility of the Hub repo: it needs --push-to-hub")
     if args.push_to_hub:  # before the sampling, not after it
-        hub.check_can_push(f"--push-to-hub {args.repo_id}")
+        hub.check_can_push(f"--push-to-hub {args.repo_id}", args.repo_id)
     if args.start == "noise":  # before the checkpoint is loaded (or downloaded)
         _check_no_expert_frames(args)
     torch.set_num_threads(args.threads)

@@ -153,7 +153,7 @@ def convert_dataset(
             clipped = int((out_of_bounds(actions, spaces.low, spaces.high) > 0).any(axis=1).sum())
             data.actions = np.clip(actions, spaces.low, spaces.high).astype(np.float32)
     provenance = {
-        "source": {"type": "minari" if source.is_dir() else "d4rl", "path": str(source.resolve()), **info,
+        "source": {"type": "minari" if source.is_dir() else "d4rl", "path": str(source), **info,
                    "episodes": kept},
         "seed": None,
         "keep_best": keep_best,

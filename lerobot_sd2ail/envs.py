@@ -62,6 +62,13 @@ def prepare_rendering() -> None:
         logger.info("sd2ail: MUJOCO_GL=%s (headless rendering; set MUJOCO_GL to choose another backend)", choice)
 
 
+def time_limit_in(task_kwargs: Mapping[str, Any], instead: str) -> str | None:
+    """Why `task_kwargs` cannot go to gym.make: they hold its own time limit (`instead`: what sets it)."""
+    if "max_episode_steps" in task_kwargs:
+        return f"max_episode_steps is gym.make's time limit, not a task kwarg ({instead})"
+    return None
+
+
 def make_task_env(task: str, task_kwargs: TaskKwargs | None = None, **make_options: Any) -> gym.Env:
     """The raw Gymnasium env of `task` with its own TimeLimit (used for collection and recording); `make_options`
     (render_mode, width, height, max_episode_steps) go to gym.make, with `prepare_rendering` first if it renders."""
@@ -218,6 +225,8 @@ class MujocoEnv(EnvConfig):
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"--env.episode_length must be >= 1 (or unset: the task's own limit), got "
                               f"{self.episode_length}")
+        if problem := time_limit_in(self.task_kwargs, "set --env.episode_length"):
+            raise ConfigError(f"--env.task_kwargs={self.task_kwargs}: {problem}")
         register_task(self.task)
         try:
             spaces = task_spaces(self.task, self.task_kwargs)

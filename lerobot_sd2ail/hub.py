@@ -1,4 +1,4 @@
-"""Hugging Face Hub: model cards and checkpoint summaries for lerobot's own push, dataset push/pull, clear errors.
+"""Hugging Face Hub: checkpoint summaries for lerobot's own push, dataset push/pull, one-line errors.
 
 Nothing here talks to huggingface.co directly: every call goes through `huggingface_hub` to the configured endpoint
 (`HF_ENDPOINT`), and cards are validated by that endpoint when they are committed (`RepoCard.validate()`, which
@@ -7,6 +7,7 @@ posts to huggingface.co whatever the endpoint, is never called).
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -14,7 +15,6 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
-from importlib.resources import files
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,7 +22,7 @@ import numpy as np
 import requests
 import torch
 from draccus.utils import DraccusException
-from huggingface_hub import HfApi, ModelCard, ModelCardData, constants, get_token, snapshot_download
+from huggingface_hub import HfApi, constants, get_token, snapshot_download
 from huggingface_hub.errors import (
     EntryNotFoundError,
     HfHubHTTPError,
@@ -100,7 +100,7 @@ def checkpoint_dir(spec: str) -> tuple[Path, str]:
     path = Path(spec)
     if path.is_dir():
         path = internals.policy_dir(path)
-        return path, str(path.resolve())
+        return path, str(path)  # as given, never made absolute (it goes into what is pushed)
     try:
         with hub_errors(f"download model {spec}"):
             local = Path(snapshot_download(spec, repo_type="model", allow_patterns=["*.json", "*.safetensors", "*.md"]))
@@ -152,8 +152,11 @@ def expert_tau(policy: TrainedPolicy) -> tuple[float, int] | None:
 def checkpoint_summary(policy: TrainedPolicy) -> dict[str, Any]:
     """Task, variant, steps, expert data and tau of the run, as stored in SUMMARY_FILE."""
     cfg, run, meta = policy.config, policy.online_run, policy.dataset_meta
-    summary: dict[str, Any] = {"task": cfg.env_task, "task_kwargs": cfg.env_task_kwargs,
-                               "variant": cfg.variant, "switches": {k: getattr(cfg, k) for k in SWITCHES}}
+    switches = {k: getattr(cfg, k) for k in SWITCHES}
+    if cfg.actor_ema_tau == 0:
+        del switches["eval_actor"]  # no weight average: the online actor is the only one
+    summary: dict[str, Any] = {"task": cfg.env_task, "task_kwargs": cfg.env_task_kwargs, "variant": cfg.variant,
+                               "switches": switches}
     if run is None:
         return summary
     counters = run.summary(cfg.env_steps_per_update)
@@ -171,7 +174,7 @@ def write_checkpoint_extras(policy: TrainedPolicy, directory: Path) -> None:
     summary = checkpoint_summary(policy)
     (directory / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
     if policy.config.pseudo_export and internals.is_training_checkpoint(directory):
-        export_pseudo_experts(policy, directory.parent / synthetic.EXPORT_DIR, f"`{directory.resolve()}`", summary)
+        export_pseudo_experts(policy, directory.parent / synthetic.EXPORT_DIR, f"`{directory}`", summary)
 
 
 def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summary: dict[str, Any]) -> Path | None:
@@ -201,90 +204,12 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
     return root
 
 
-def _deterministic_actions(policy: TrainedPolicy) -> str:
-    """What acts in evaluation: tanh(mean) of the online actor, or of its weight average."""
-    cfg = policy.config
-    if cfg.actor_ema_tau > 0 and cfg.eval_actor == "ema":
-        return f"deterministic tanh(mean) actions of the actor's weight average (actor_ema_tau={cfg.actor_ema_tau:g})"
-    return "deterministic tanh(mean) actions"
-
-
-def _evaluation_text(policy: TrainedPolicy) -> str:
-    ctx = policy.train_context
-    info = internals.train_loop_eval_info()
-    actions = _deterministic_actions(policy)
-    if info is None or ctx is None or not ctx.train_cfg.eval_freq or not info.get("per_task"):
-        return (f"Not evaluated during training. Evaluate with the `lerobot-eval` command below ({actions}; "
-                "lerobot-eval seeds episode i with `--seed` + i).")
-    cfg = ctx.train_cfg
-    returns = [r for task in info.get("per_task", []) for r in task["metrics"]["sum_rewards"]]
-    step = cfg.steps // cfg.eval_freq * cfg.eval_freq
-    seed = "unseeded" if cfg.seed is None else f"episode i reset with seed {cfg.seed} + i"
-    return (f"Average return **{sum(returns) / len(returns):.2f}** over {synthetic.plural(len(returns), 'episode')} "
-            f"(per episode: {', '.join(f'{r:.1f}' for r in returns)}). Protocol: lerobot-train's evaluation at step "
-            f"{step} on `{cfg.env.task}` with its own time limit, {actions}, {seed}.")
-
-
-def render_model_card(policy: TrainedPolicy, dataset_repo_id: str | None, license: str | None,
-                      tags: list[str] | None, *, summary: dict[str, Any] | None = None, evaluation: str | None = None,
-                      repo_id: str | None = None) -> ModelCard:
-    """The model card of hub_cards/model_card.md with the run's real values (lerobot's generate_model_card hook).
-
-    For a checkpoint loaded back, `summary` (its sd2ail_summary.json), `evaluation` (text of an evaluation made
-    after training) and `repo_id` (where it is used from) stand in for the live run's."""
-    cfg = policy.config
-    summary = summary or checkpoint_summary(policy)
-    repo_id = repo_id or cfg.repo_id
-    expert, ctx = summary.get("expert"), policy.train_context
-    steps = "unknown (not saved by lerobot-train)"
-    if "step" in summary:
-        total = f" of {ctx.steps}" if ctx is not None else ""
-        steps = (f"{summary['step']}{total} lerobot-train steps: {summary['env_steps']} env steps, "
-                 f"{summary['updates']} SD2AIL updates after {cfg.warmup_steps} random warm-up steps")
-    pseudo = "not used by this variant"
-    if cfg.uses_pseudo_experts and "pseudo_buffer" in summary:
-        pseudo = f"{summary['pseudo_buffer']} samples (capacity {cfg.pseudo_buffer_capacity})"
-        if cfg.pseudo_export_repo_id:
-            pseudo += f", published as the dataset `{cfg.pseudo_export_repo_id}`"
-    card_data = ModelCardData(
-        license=license or "apache-2.0", library_name="lerobot", pipeline_tag="robotics", model_name="sd2ail",
-        tags=sorted(set(tags or []) | {"robotics", "lerobot", "sd2ail", "imitation-learning", str(cfg.env_task)}),
-        datasets=[dataset_repo_id] if dataset_repo_id else None,
-    )
-    template = files("lerobot_sd2ail").joinpath("hub_cards", "model_card.md").read_text(encoding="utf-8")
-    return ModelCard.from_template(
-        card_data, template_str=template, repo_id=repo_id, task=cfg.env_task, variant=cfg.variant,
-        task_kwargs=f" with `{cfg.env_task_kwargs}`" if cfg.env_task_kwargs else "",
-        dataset_repo_id=dataset_repo_id,
-        expert=(f"{expert['trajectories']} trajector{'y' if expert['trajectories'] == 1 else 'ies'} "
-                f"({expert['frames']} frames; episodes {expert['episodes'] or 'all'})") if expert else "unknown",
-        steps=steps, pseudo=pseudo, evaluation=evaluation or _evaluation_text(policy),
-        synthesize=_synthesize_command(cfg, repo_id, dataset_repo_id, expert),
-        tau=f"{summary['tau']:.6g} over {summary['tau_frames']} frames" if "tau" in summary else "not used",
-        switches=[(name, str(value).lower() if isinstance(value, bool) else value)
-                  for name, value in summary["switches"].items()],
-    )
-
-
-def _synthesize_command(cfg: Any, repo_id: str | None, dataset_repo_id: str | None, expert: dict | None) -> str:
-    """The card's `lerobot-sd2ail synthesize` line (after a newline), or "" for a variant without pseudo-experts; a
-    checkpoint whose chains start from noised expert frames also names the expert dataset they need."""
-    if not cfg.uses_pseudo_experts:
-        return ""
-    line = f"\nlerobot-sd2ail synthesize --policy.path={repo_id} --num-samples 100000 --repo-id <user>/<dataset>"
-    if cfg.synthesis_start != "experts":
-        return line
-    episodes = " ".join(map(str, expert["episodes"])) if expert and expert["episodes"] else ""
-    return (line + f" \\\n  --expert-dataset <local folder of {dataset_repo_id or 'the expert dataset'}>"
-            + (f" --expert-episodes {episodes}" if episodes else ""))
-
-
 def push_pseudo_export(policy: TrainedPolicy, output_dir: Path) -> None:
     """At the end of training (with push_to_hub): export the final buffer to <output_dir>/pseudo_experts and push it."""
     repo_id = policy.config.pseudo_export_repo_id
     if repo_id is None:
         return
-    source = f"`{policy.config.repo_id}` (lerobot-train output `{Path(output_dir).resolve()}`)"
+    source = f"`{policy.config.repo_id}` (lerobot-train output `{output_dir}`)"
     root = export_pseudo_experts(policy, Path(output_dir) / synthetic.EXPORT_DIR, source, checkpoint_summary(policy))
     if root is None:
         logger.warning("sd2ail: the pseudo-expert buffer is empty: nothing pushed to %s", repo_id)
@@ -293,12 +218,42 @@ def push_pseudo_export(policy: TrainedPolicy, output_dir: Path) -> None:
 
 
 # ---------------------------------------------------------------- datasets
-def check_can_push(what: str) -> None:
-    """Before work whose result is to be pushed (`what` names the option): the Hub is online and a token is set."""
+def check_can_push(what: str, repo_id: str | None) -> None:
+    """Before work whose result is to be pushed to `repo_id` (`what` names the option): the Hub is online, a token is
+    set, and the Hub says it may write to the repo's namespace (its user's, or an organisation's where the user's role
+    is not read; a fine-grained token's scopes are left to the Hub). A Hub that does not answer whoami (a rate limit,
+    an outage) is only a warning: the push at the end reports its own failure."""
     if constants.HF_HUB_OFFLINE:
         raise InputError(f"{what}: HF_HUB_OFFLINE is set, so nothing can be pushed")
-    if not get_token():
+    token = get_token()
+    if not token:
         raise InputError(f"{what}: no Hugging Face token (set HF_TOKEN or run `hf auth login`)")
+    try:
+        me = _whoami(constants.ENDPOINT, token)
+    except requests.HTTPError as e:  # whoami raises a 401 as a plain HTTPError, other answers as HfHubHTTPError
+        status = e.response.status_code if e.response is not None else None
+        if status == 401:
+            raise InputError(f"{what}: {constants.ENDPOINT} refused the Hugging Face token (HTTP 401: "
+                             f"{str(e).splitlines()[0]})") from e
+        logger.warning("sd2ail: cannot check the Hugging Face token for %s (HTTP %s); going on", what, status)
+        return
+    except (requests.ConnectionError, requests.Timeout) as e:
+        logger.warning("sd2ail: cannot check the Hugging Face token for %s (%s); going on", what, type(e).__name__)
+        return
+    user = me.get("name", "?")
+    if me.get("auth", {}).get("accessToken", {}).get("role") == "read":
+        raise InputError(f"{what}: the Hugging Face token of {user} is read-only; pushing needs a write token")
+    namespaces = [user, *(org.get("name") for org in me.get("orgs", []) if org.get("roleInOrg") != "read")]
+    namespace = repo_id.split("/")[0] if repo_id and "/" in repo_id else user  # no namespace: the user's own
+    if namespace not in namespaces:
+        raise InputError(f"{what}: the Hugging Face token is {user}'s, which cannot write to the namespace "
+                         f"{namespace!r} (it can write to {', '.join(map(repr, namespaces))})")
+
+
+@functools.lru_cache(maxsize=4)
+def _whoami(endpoint: str, token: str) -> dict[str, Any]:
+    """The Hub's whoami-v2 answer for `token`, asked once per process (the Hub rate-limits it)."""
+    return HfApi(endpoint=endpoint).whoami(token=token)
 
 
 def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
@@ -329,7 +284,7 @@ def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
 @contextmanager
 def _staged_with_card(root: Path, repo_id: str) -> Iterator[Path]:
     """The dataset's files (hard links where the file system allows, else copies; no images/) beside a README.md
-    card naming `repo_id`, in a temporary folder; `root` itself is left as it is."""
+    card naming `repo_id`, in a temporary folder (`_staging_folder`); `root` itself is left as it is."""
     def link_or_copy(src: str, dst: str) -> None:
         try:
             os.link(src, dst)
@@ -337,12 +292,30 @@ def _staged_with_card(root: Path, repo_id: str) -> Iterator[Path]:
             shutil.copy2(src, dst)
 
     card = str(synthetic.dataset_card_for(root, repo_id))
-    with tempfile.TemporaryDirectory(prefix="sd2ail-push-") as tmp:
-        staged = Path(tmp) / "dataset"  # not root.name: "" for `--root .`
+    folder = None
+    try:
+        folder = _staging_folder(root)
+        staged = Path(folder.name) / "dataset"  # not root.name: "" for `--root .`
         shutil.copytree(root, staged, copy_function=link_or_copy, ignore=shutil.ignore_patterns("images"))
         (staged / "README.md").unlink(missing_ok=True)  # a link: writing through it would change root's card
         (staged / "README.md").write_text(card)
+    except OSError as e:
+        if folder is not None:
+            folder.cleanup()
+        reason = str(e.args[0][0][2]) if isinstance(e, shutil.Error) else str(e)  # copytree's first failure
+        raise HubError(f"cannot push dataset {repo_id}: staging its files for the upload failed ({reason}); the "
+                       f"local files at {root} are intact") from e
+    with folder:
         yield staged
+
+
+def _staging_folder(root: Path) -> tempfile.TemporaryDirectory:
+    """A hidden temporary folder beside `root` (on its file system, so hard links work), or the system's where root's
+    parent cannot hold one."""
+    try:
+        return tempfile.TemporaryDirectory(prefix=f".{root.resolve().name}.push-", dir=root.resolve().parent)
+    except OSError:
+        return tempfile.TemporaryDirectory(prefix="sd2ail-push-")
 
 
 def _create_dataset_repo(api: HfApi, repo_id: str, private: bool | None) -> bool:

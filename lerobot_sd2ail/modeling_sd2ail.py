@@ -25,11 +25,11 @@ from lerobot_sd2ail.hub import (
     hub_errors,
     load_pseudo_seed,
     push_pseudo_export,
-    render_model_card,
     write_checkpoint_extras,
 )
 from lerobot_sd2ail.learner import Learner
 from lerobot_sd2ail.model import SD2AILModel
+from lerobot_sd2ail.model_card import render_model_card
 from lerobot_sd2ail.online import OnlineRun
 from lerobot_sd2ail.process import apply_training_settings
 from lerobot_sd2ail.run_state import STATE_DIR, check_state_files
@@ -50,7 +50,10 @@ class SD2AILPolicy(SD2AILModel):
         if context is not None and context.resuming:  # before the experts and the env are loaded
             check_state_files(context.resume_dir / STATE_DIR)
         if context is not None and config.push_to_hub:  # not after the training
-            check_can_push(f"--policy.repo_id={config.repo_id} pushes the model at the end of training")
+            check_can_push(f"--policy.repo_id={config.repo_id} pushes the model at the end of training", config.repo_id)
+            if config.pseudo_export_repo_id:
+                check_can_push(f"--policy.pseudo_export_repo_id={config.pseudo_export_repo_id} pushes the "
+                               "pseudo-experts at the end of training", config.pseudo_export_repo_id)
         if dataset_meta is not None:  # the task and the env's action bounds, which the model is built with
             resolve_task(config, context, dataset_meta)
         super().__init__(config, dataset_stats)

@@ -1,9 +1,11 @@
 """An in-memory Hugging Face Hub on 127.0.0.1 that the real `huggingface_hub` 0.35 client pushes to and pulls from.
 
-It speaks the endpoints the client uses: create_repo (409 when it exists), repo info per revision
-(file list, sha, `xetEnabled: false`), preupload, NDJSON commits, validate-yaml, the LFS batch API with PUT uploads,
-HEAD/GET resolve, refs, tags and branches, the file tree (for `upload_folder(delete_patterns=...)`) and repo
-deletion. Writes need `Authorization: Bearer <token>` (401 otherwise); unknown repos, revisions and files answer 404
+It speaks the endpoints the client uses: create_repo (409 when it exists), whoami-v2 (the token's user, its
+organisations and the token's role), repo info per revision (file list, sha, `xetEnabled: false`), preupload, NDJSON
+commits, validate-yaml, the LFS batch API with PUT uploads, HEAD/GET resolve, refs, tags and branches, the file tree
+(for `upload_folder(delete_patterns=...)`) and repo deletion. Writes need `Authorization: Bearer <token>` (401
+otherwise) of a write token (READ_TOKEN's are answered 403), and a repo is created only in the token user's namespace
+or an organisation where the user's role is not read (403 otherwise); unknown repos, revisions and files answer 404
 with the Hub's `X-Error-Code`, so the client raises its own typed errors. Repos are never Xet-enabled: the Xet
 upload path of real new Hub repos cannot be exercised offline. `die_during(method, path_part)` makes the server drop
 the connection mid-request and stop listening; `fail_once(method, path_part, status)` answers the next such request
@@ -28,7 +30,10 @@ from urllib.parse import parse_qs, unquote, urlsplit
 from hub_storage import GITATTRIBUTES, HubHTTPError, Repo, StoredFile, is_lfs
 
 TOKEN = "hf_emulator_write_token"
+READ_TOKEN = "hf_emulator_read_token"  # the same user's, with read rights only
 USER = "user"
+ORG = "lab"  # an organisation USER writes to
+READ_ORG = "readers"  # an organisation USER has the read role in
 KINDS = {"models": "model", "datasets": "dataset"}
 PREFIX = {"model": "", "dataset": "datasets/"}
 REPO = r"(?P<repo>[\w.-]+/[\w.-]+)"
@@ -48,7 +53,9 @@ class HubEmulator:
     """The Hub's state (repos, uploaded LFS objects, request log) and the HTTP server around it."""
 
     def __init__(self, tokens: dict[str, str] | None = None):
-        self.tokens = tokens if tokens is not None else {TOKEN: USER}
+        self.tokens = tokens if tokens is not None else {TOKEN: USER, READ_TOKEN: USER}
+        self.read_tokens = {READ_TOKEN}
+        self.orgs = {USER: {ORG: "write", READ_ORG: "read"}}  # user -> organisation -> its role there
         self.repos: dict[tuple[str, str], Repo] = {}
         self.lfs_objects: dict[str, bytes] = {}
         self.requests: list[tuple[str, str]] = []
@@ -107,6 +114,9 @@ class HubEmulator:
             status, self._fail = self._fail[2], None
             raise HubHTTPError(status, f"emulated failure of {method} {path}")
         user = self._user(headers)
+        writes = method in ("POST", "PUT", "DELETE") and path != "/api/validate-yaml"
+        if writes and self._token(headers) in self.read_tokens:
+            raise HubHTTPError(403, "Authorization error: this token has read rights only")
         for pattern, verb, route in self._routes():
             match = re.fullmatch(pattern, path)
             if match and verb == method:
@@ -137,11 +147,16 @@ class HubEmulator:
             (rf"{git}/resolve/(?P<revision>[^/]+)/(?P<file>.+)", "GET", self._resolve),
         )
 
-    def _user(self, headers) -> str | None:
+    @staticmethod
+    def _token(headers) -> str | None:
         auth = headers.get("Authorization", "")
-        if not auth.startswith("Bearer "):
+        return auth.removeprefix("Bearer ") if auth.startswith("Bearer ") else None
+
+    def _user(self, headers) -> str | None:
+        token = self._token(headers)
+        if token is None:
             return None
-        user = self.tokens.get(auth.removeprefix("Bearer "))
+        user = self.tokens.get(token)
         if user is None:
             raise HubHTTPError(401, "Invalid credentials in Authorization header", extra={"message": True})
         return user
@@ -162,7 +177,10 @@ class HubEmulator:
         self._need_user(user)
         req = json.loads(body)
         kind = req.get("type") or "model"
-        repo_id = f"{req.get('organization') or user}/{req['name']}"
+        namespace = req.get("organization") or user
+        if namespace != user and self.orgs.get(user, {}).get(namespace, "read") == "read":
+            raise HubHTTPError(403, f'You don\'t have the rights to create a {kind} under the namespace "{namespace}"')
+        repo_id = f"{namespace}/{req['name']}"
         url = f"{self.url}/{PREFIX[kind]}{repo_id}"
         if (kind, repo_id) in self.repos:
             return _json(409, {"error": f"You already created this {kind} repo", "url": url})
@@ -178,8 +196,11 @@ class HubEmulator:
         del self.repos[(kind, f"{req.get('organization') or user}/{req['name']}")]
         return _json(200, {})
 
-    def _whoami(self, user, **_) -> tuple[int, dict, bytes]:
-        return _json(200, {"type": "user", "name": self._need_user(user), "auth": {"accessToken": {"role": "write"}}})
+    def _whoami(self, user, headers, **_) -> tuple[int, dict, bytes]:
+        orgs = [{"type": "org", "name": org, "roleInOrg": role} for org, role in self.orgs.get(user, {}).items()]
+        role = "read" if self._token(headers) in self.read_tokens else "write"
+        return _json(200, {"type": "user", "name": self._need_user(user), "orgs": orgs,
+                           "auth": {"type": "access_token", "accessToken": {"role": role}}})
 
     def _validate_yaml(self, body, **_) -> tuple[int, dict, bytes]:
         content = json.loads(body).get("content", "")

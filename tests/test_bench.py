@@ -20,7 +20,8 @@ from packaging.version import Version
 from safetensors.torch import load_file
 
 from lerobot_sd2ail import analysis
-from lerobot_sd2ail.bench import RESUME_CONFIG, TRAIN_DIR, Bench, BenchError, machine, plan, portable, write_atomic
+from lerobot_sd2ail.atomic_files import write_atomic
+from lerobot_sd2ail.bench import RESUME_CONFIG, TRAIN_DIR, Bench, BenchError, machine, plan, portable
 from lerobot_sd2ail.bench_report import summarise
 from lerobot_sd2ail.cli import build_parser, main
 
@@ -355,6 +356,30 @@ def test_a_run_gets_sigterm_when_the_harness_dies_without_stopping_it(tmp_path: 
     proc.kill()
     proc.wait()
     assert _wait_for(terminated, 30)
+
+
+def test_a_second_signal_while_the_runs_stop_still_records_them_interrupted(hopper_demos: Path, tmp_path: Path,
+                                                                             capsys):
+    """Ctrl-C twice: the second one arrives while a run is still writing its checkpoint (a child that takes a second
+    to exit on SIGTERM, with lerobot-train's status 128 + 15); the harness waits for it and records it as
+    interrupted, and says why it waits."""
+    harness = planned(bench_argv(tmp_path / "out", hopper_demos))
+    run = harness.runs[0]
+    harness.run_dir(run).mkdir(parents=True)
+    ready = tmp_path / "ready"
+    child = (f"import pathlib, signal, sys, time\n"
+             f"signal.signal(signal.SIGTERM, lambda *_: (time.sleep(1.0), sys.exit(143)))\n"
+             f"pathlib.Path({str(ready)!r}).touch()\ntime.sleep(60)")
+    proc = subprocess.Popen([sys.executable, "-c", child])
+    lock = os.open(harness.run_dir(run) / "lock", os.O_RDWR | os.O_CREAT)
+    assert _wait_for(ready, 60), "the child did not start"
+    before = signal.getsignal(signal.SIGINT)  # Python's default_int_handler; ignored in an xdist worker
+    threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
+    harness.stop({run: (proc, lock)})  # no KeyboardInterrupt out of it
+    assert proc.returncode == 143
+    assert json.loads((harness.run_dir(run) / "run.json").read_text())["status"] == "interrupted"
+    assert "stopping: waiting for 1 run(s) to write their checkpoints" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def _wait_for(path: Path, seconds: float) -> bool:

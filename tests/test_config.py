@@ -96,6 +96,8 @@ REFUSED = [
      "pseudo_export_repo_id is pushed with the model at the end of training: needs push_to_hub"),
     ({"actor_ema_tau": 1.5}, "actor_ema_tau " + NUM.format("[0, 1]", 1.5)),
     ({"eval_actor": "average"}, "eval_actor must be one of ('ema', 'online'), got 'average'"),
+    ({"env_task_kwargs": {"max_episode_steps": 100}}, "env_task_kwargs={'max_episode_steps': 100}: max_episode_steps "
+     "is gym.make's time limit, not a task kwarg (lerobot-train's --env.episode_length sets it)"),
     ({"actor_ema_tau": 0.01, "behavior_cloning": True},
      "actor_ema_tau averages the SAC actor over its updates: the BC row (behavior_cloning) has none of them"),
     ({"repo_id": "user/my model"}, f"repo_id: Repo id must use alphanumeric chars{REPO_ID_RULES}: 'user/my model'."),
@@ -137,6 +139,8 @@ def test_values_at_the_edge_of_each_range_are_accepted(overrides: dict):
     ({"render_height": -3}, "--env.render_height must be >= 1, got -3"),
     ({"episode_length": 0}, "--env.episode_length must be >= 1 (or unset: the task's own limit), got 0"),
     ({"task_kwargs": {"bogus": 1}}, "Hopper-v5 does not accept --env.task_kwargs={'bogus': 1}: "),
+    ({"task_kwargs": {"max_episode_steps": 100}}, "--env.task_kwargs={'max_episode_steps': 100}: max_episode_steps is "
+                                                  "gym.make's time limit, not a task kwarg (set --env.episode_length)"),
 ])
 def test_env_config_errors(overrides: dict, message: str):
     with pytest.raises(InputError) as raised:

@@ -13,9 +13,11 @@ from test_datasets import TASK, frames, output_args, run_cli
 from lerobot_sd2ail.datasets import read_sd2ail_metadata
 
 
-def test_convert_d4rl(tmp_path: Path, capsys):
+def test_convert_d4rl(tmp_path: Path, capsys, monkeypatch):
     arrays = d4rl_arrays()
-    source = write_h5(tmp_path / "hopper.hdf5", arrays)
+    write_h5(tmp_path / "hopper.hdf5", arrays)
+    monkeypatch.chdir(tmp_path)
+    source = Path("hopper.hdf5")  # recorded as given: no absolute local path in what may be pushed
     code, _ = run_cli(["convert", "--source", str(source)] + output_args(tmp_path / "ds"), capsys)
     assert code == 0
     data = frames(tmp_path / "ds")
@@ -26,7 +28,7 @@ def test_convert_d4rl(tmp_path: Path, capsys):
     assert np.flatnonzero(data["next.done"]).tolist() == [6]
     assert np.flatnonzero(data["next.truncated"]).tolist() == [14, 24]  # the tail's last frame is truncated
     metadata = read_sd2ail_metadata(tmp_path / "ds")
-    assert metadata["source"] == {"type": "d4rl", "path": str(source.resolve()), "episodes": [0, 1, 2]}
+    assert metadata["source"] == {"type": "d4rl", "path": "hopper.hdf5", "episodes": [0, 1, 2]}
     assert metadata["episode_lengths"] == [7, 8, 10]
     assert metadata["episode_returns"] == pytest.approx(
         [arrays["rewards"][s:e].astype(np.float64).sum() for s, e in ((0, 7), (7, 15), (15, 25))], rel=1e-12

@@ -152,6 +152,7 @@ def test_lerobot_train_pushes_weights_processors_and_a_rendered_card(pushed, hub
                  "| `--policy.use_pseudo_experts` | `true` |", "| `--policy.discriminator_type` | `diffusion` |",
                  f'SD2AILPolicy.from_pretrained("{MODEL}")', f"lerobot-eval --policy.path={MODEL}", f"`{BUFFER}`"):
         assert text in card, text
+    assert "eval_actor" not in card  # no weight average: the online actor is the only one
     assert ("POST", "/api/validate-yaml") in hub.requests  # the card was validated by the endpoint, not huggingface.co
 
 
@@ -261,7 +262,7 @@ def test_synthesize_from_a_local_checkpoint(pushed, synthesized, tmp_path, capsy
     for field in ("observations", "actions", "confidence"):  # same weights, seed and batches: the same samples
         np.testing.assert_array_equal(getattr(local, field), getattr(from_hub, field)[:50])
     source = json.loads((root / "meta" / "sd2ail.json").read_text())["source"]
-    assert source == f"`{(checkpoint / 'pretrained_model').resolve()}`"
+    assert source == f"`{checkpoint / 'pretrained_model'}`"  # the path as given
     capsys.readouterr()
     assert main([*argv, "--root", str(tmp_path / "none"), "--tau", "0.999999", "--max-candidates", "2048"]) == 2
     assert "error: only 0 of 50 samples had D > tau = 1 after 2048 candidates" in capsys.readouterr().err
@@ -369,15 +370,33 @@ def test_a_dataset_in_an_unreadable_format_is_a_clear_error(hub, tmp_path, tags,
 
 
 @pytest.mark.slow
-def test_synthesize_refuses_to_push_without_a_token_before_it_samples(pushed, hub, tmp_path):
+@pytest.mark.parametrize(("repo_id", "token", "problem"), [
+    ("user/no-token", False, "no Hugging Face token (set HF_TOKEN or run `hf auth login`)"),
+    ("someone/else", True, "the Hugging Face token is user's, which cannot write to the namespace 'someone' (it can "
+                           "write to 'user', 'lab')"),
+])
+def test_synthesize_refuses_a_push_it_cannot_make_before_it_samples(pushed, hub, tmp_path, repo_id, token, problem):
     root = tmp_path / "never"
     result = run([BIN / "lerobot-sd2ail", "synthesize", f"--policy.path={pushed[0] / 'checkpoints' / 'last'}",
-                  "--num-samples", "20", "--repo-id", "user/no-token", "--root", root, "--push-to-hub"],
-                 hub_env(hub, tmp_path / "hf", token=False), check=False)
+                  "--num-samples", "20", "--repo-id", repo_id, "--root", root, "--push-to-hub"],
+                 hub_env(hub, tmp_path / "hf", token=token), check=False)
     assert result.returncode == 2
-    assert error_line(result) == ("error: --push-to-hub user/no-token: no Hugging Face token (set HF_TOKEN or run "
-                                  "`hf auth login`)")
-    assert not root.exists() and hub.repo("dataset", "user/no-token") is None
+    assert error_line(result) == f"error: --push-to-hub {repo_id}: {problem}"
+    assert not root.exists() and hub.repo("dataset", repo_id) is None
+
+
+@pytest.mark.slow
+def test_lerobot_train_refuses_a_pseudo_export_it_cannot_push_before_it_trains(hopper_demos, hub, tmp_path):
+    out = tmp_path / "run"
+    args = [*TRAIN, f"--dataset.repo_id={DEMO_REPO_ID}", f"--dataset.root={hopper_demos}", "--steps=80",
+            f"--output_dir={out}", "--policy.repo_id=user/never-trained", "--policy.pseudo_export=true",
+            "--policy.pseudo_export_repo_id=someone/buffer"]
+    result = run([BIN / "lerobot-train", *args], hub_env(hub, tmp_path / "hf"), check=False)
+    assert result.returncode == 1
+    assert error_line(result) == ("error: --policy.pseudo_export_repo_id=someone/buffer pushes the pseudo-experts at "
+                                  "the end of training: the Hugging Face token is user's, which cannot write to the "
+                                  "namespace 'someone' (it can write to 'user', 'lab')")
+    assert not (out / "checkpoints").exists() and "Training:" not in result.stderr
 
 
 @pytest.mark.slow

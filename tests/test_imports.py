@@ -70,13 +70,13 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 # sits below training; lerobot enters through the policy's hooks (forward, update, save, push), so the LeRobot policy
 # class on top connects the model to training and IO, which see it through `protocols.TrainedPolicy` only.
 LAYERS = {
-    "base": ["errors", "internals", "compilation", "process"],
+    "base": ["errors", "internals", "compilation", "process", "atomic_files"],
     "algorithm": ["analysis", "diffusion", "discriminator", "pseudo_experts", "pedr", "sac", "replay"],
     "tasks and data": ["envs", "datasets", "dataset_writing"],
     "LeRobot config": ["configuration_sd2ail", "processor_sd2ail", "preflight"],
     "model": ["model"],
     "training": ["context", "collector", "run_metrics", "run_state", "signals", "online", "learner"],
-    "IO": ["protocols", "synthetic", "hub", "recording", "converters"],
+    "IO": ["protocols", "synthetic", "hub", "model_card", "recording", "converters"],
     "LeRobot policy": ["modeling_sd2ail", ""],
     "tools": ["train_args", "cli", "bench_inputs", "bench", "bench_report"],
 }
