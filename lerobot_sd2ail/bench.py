@@ -26,6 +26,7 @@ from collections.abc import Callable
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.atomic_files import write_atomic
@@ -312,16 +313,24 @@ class Bench:
                 print(f"stopping: waiting for {len(live)} run(s) to write their checkpoints (SIGKILL stops without)",
                       file=sys.stderr, flush=True)
 
-        held = {sig: signal.signal(sig, still_stopping) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+        held: dict[int, Any] = {}
+        errors: list[BaseException] = []
         try:
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+                held[sig] = signal.signal(sig, still_stopping)
             for proc, _ in live.values():
                 proc.send_signal(signal.SIGTERM)
             for run, (proc, lock) in active.items():
-                self.finish(run, proc.wait(), lock, interrupted=True)
+                try:  # one record that cannot be written does not leave the other runs unrecorded
+                    self.finish(run, proc.wait(), lock, interrupted=True)
+                except Exception as e:  # noqa: BLE001 (re-raised below)
+                    errors.append(e)
                 del live[run]
         finally:
             for sig, handler in held.items():
                 signal.signal(sig, handler)
+        if errors:
+            raise errors[0]
 
 
 def attempt(record: dict) -> dict:

@@ -32,7 +32,7 @@ from huggingface_hub.errors import (
     RepositoryNotFoundError,
     RevisionNotFoundError,
 )
-from huggingface_hub.utils import validate_repo_id
+from huggingface_hub.utils import build_hf_headers, get_session, hf_raise_for_status, validate_repo_id
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
 from lerobot.utils.constants import HF_LEROBOT_HOME
@@ -230,14 +230,13 @@ def check_can_push(what: str, repo_id: str | None) -> None:
         raise InputError(f"{what}: no Hugging Face token (set HF_TOKEN or run `hf auth login`)")
     try:
         me = _whoami(constants.ENDPOINT, token)
-    except requests.HTTPError as e:  # whoami raises a 401 as a plain HTTPError, other answers as HfHubHTTPError
-        status = e.response.status_code if e.response is not None else None
-        if status == 401:
-            raise InputError(f"{what}: {constants.ENDPOINT} refused the Hugging Face token (HTTP 401: "
-                             f"{str(e).splitlines()[0]})") from e
-        logger.warning("sd2ail: cannot check the Hugging Face token for %s (HTTP %s); going on", what, status)
+    except HfHubHTTPError as e:
+        if e.response is not None and e.response.status_code == 401:
+            raise InputError(f"{what}: {_reason(e, constants.ENDPOINT)}") from e
+        logger.warning("sd2ail: cannot check the Hugging Face token for %s (%s); going on", what,
+                       _reason(e, constants.ENDPOINT))
         return
-    except (requests.ConnectionError, requests.Timeout) as e:
+    except (requests.RequestException, OfflineModeIsEnabled, ValueError) as e:  # no answer, or no JSON
         logger.warning("sd2ail: cannot check the Hugging Face token for %s (%s); going on", what, type(e).__name__)
         return
     user = me.get("name", "?")
@@ -252,8 +251,12 @@ def check_can_push(what: str, repo_id: str | None) -> None:
 
 @functools.lru_cache(maxsize=4)
 def _whoami(endpoint: str, token: str) -> dict[str, Any]:
-    """The Hub's whoami-v2 answer for `token`, asked once per process (the Hub rate-limits it)."""
-    return HfApi(endpoint=endpoint).whoami(token=token)
+    """The Hub's whoami-v2 answer for `token`, asked once per process (the Hub rate-limits it) and, unlike
+    `HfApi.whoami`, with a time limit (HF_HUB_ETAG_TIMEOUT)."""
+    answer = get_session().get(f"{endpoint}/api/whoami-v2", headers=build_hf_headers(token=token),
+                               timeout=constants.HF_HUB_ETAG_TIMEOUT)
+    hf_raise_for_status(answer)
+    return answer.json()
 
 
 def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
@@ -292,20 +295,23 @@ def _staged_with_card(root: Path, repo_id: str) -> Iterator[Path]:
             shutil.copy2(src, dst)
 
     card = str(synthetic.dataset_card_for(root, repo_id))
-    folder = None
+    def failed(e: OSError) -> HubError:
+        reason = str(e.args[0][0][2]) if isinstance(e, shutil.Error) else str(e)  # copytree's first failure
+        return HubError(f"cannot push dataset {repo_id}: staging its files for the upload failed ({reason}); the "
+                        f"local files at {root} are intact")
+
     try:
         folder = _staging_folder(root)
-        staged = Path(folder.name) / "dataset"  # not root.name: "" for `--root .`
-        shutil.copytree(root, staged, copy_function=link_or_copy, ignore=shutil.ignore_patterns("images"))
-        (staged / "README.md").unlink(missing_ok=True)  # a link: writing through it would change root's card
-        (staged / "README.md").write_text(card)
     except OSError as e:
-        if folder is not None:
-            folder.cleanup()
-        reason = str(e.args[0][0][2]) if isinstance(e, shutil.Error) else str(e)  # copytree's first failure
-        raise HubError(f"cannot push dataset {repo_id}: staging its files for the upload failed ({reason}); the "
-                       f"local files at {root} are intact") from e
-    with folder:
+        raise failed(e) from e
+    with folder as tmp:
+        staged = Path(tmp) / "dataset"  # not root.name: "" for `--root .`
+        try:
+            shutil.copytree(root, staged, copy_function=link_or_copy, ignore=shutil.ignore_patterns("images"))
+            (staged / "README.md").unlink(missing_ok=True)  # a link: writing through it would change root's card
+            (staged / "README.md").write_text(card, encoding="utf-8")
+        except OSError as e:
+            raise failed(e) from e
         yield staged
 
 
@@ -313,9 +319,10 @@ def _staging_folder(root: Path) -> tempfile.TemporaryDirectory:
     """A hidden temporary folder beside `root` (on its file system, so hard links work), or the system's where root's
     parent cannot hold one."""
     try:
-        return tempfile.TemporaryDirectory(prefix=f".{root.resolve().name}.push-", dir=root.resolve().parent)
+        return tempfile.TemporaryDirectory(prefix=f".{root.resolve().name}.push-", dir=root.resolve().parent,
+                                           ignore_cleanup_errors=True)
     except OSError:
-        return tempfile.TemporaryDirectory(prefix="sd2ail-push-")
+        return tempfile.TemporaryDirectory(prefix="sd2ail-push-", ignore_cleanup_errors=True)
 
 
 def _create_dataset_repo(api: HfApi, repo_id: str, private: bool | None) -> bool:

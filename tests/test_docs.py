@@ -326,13 +326,13 @@ def test_repository_speaks_only_of_the_software():
 
 
 def test_result_files_hold_no_absolute_paths():
-    """The files the bench harness, bench_components.py, bench_synthesize.py and probe_discriminator.py write, and
-    the reports, name paths relative to the repository or to the bench's --out."""
+    """The files the bench harness, bench_components.py, bench_synthesize.py, probe_discriminator.py and
+    quick_start.py write, and the reports, name paths relative to the repository or to the bench's --out."""
     absolute = re.compile(r"""(?:^|[\s"'=])/(?:work|tmp|home|root|Users|mnt|var)/""")
     results = ROOT / "benchmarks" / "results"
     files = [*results.glob("**/*.md"), *results.glob("*/results.json"), *results.glob("*/probes/*.json"),
              *results.glob("components*.json"), *results.glob("synthesize*.json"),
-             *results.glob("throughput/*.json")]
+             *results.glob("throughput/*.json"), *results.glob("quick_start/*")]
     assert len(files) > 20
     found = [f"{f.relative_to(ROOT)}:{n}" for f in files
              for n, line in enumerate(f.read_text().splitlines(), 1) if absolute.search(line)]

@@ -107,20 +107,21 @@ def test_a_push_is_checked_against_the_tokens_rights_before_any_work(faulty, tmp
     assert errors(faulty, tmp_path / "hf", [("check", "user/mine")], tmp_path, HF_TOKEN=READ_TOKEN) == [
         "InputError: --push-to-hub user/mine: the Hugging Face token of user is read-only; pushing needs a write token"]
     assert errors(faulty, tmp_path / "hf", [("check", "user/mine")], tmp_path, HF_TOKEN="hf_expired") == [
-        f"InputError: --push-to-hub user/mine: {faulty.url} refused the Hugging Face token (HTTP 401: Invalid user "
-        "token. The token from HF_TOKEN environment variable is invalid. Note that HF_TOKEN takes precedence over `hf "
-        "auth login`.)"]
+        f"InputError: --push-to-hub user/mine: {faulty.url} refused the token (HTTP 401: Invalid credentials in "
+        "Authorization header)"]
     assert set(faulty.repos) == {("model", "user/model")}
 
 
 def test_a_hub_that_cannot_say_whose_token_it_is_does_not_stop_the_work(faulty, tmp_path):
-    """whoami rate-limited (HTTP 429): a warning, and the work goes on (the push at the end reports its own failure);
-    whoami is asked once per process however many pushes are checked."""
+    """whoami rate-limited (HTTP 429) or not answered in time: a warning, and the work goes on (the push at the end
+    reports its own failure); whoami is asked once per process however many pushes are checked."""
     faulty.answer("/api/whoami-v2", 429, "You have been rate-limited")
     assert errors(faulty, tmp_path / "hf", [("check", "user/mine"), ("check", "lab/x")], tmp_path) == [None, None]
     faulty.faults.clear()
     assert errors(faulty, tmp_path / "hf", [("check", "user/mine"), ("check", "lab/x")], tmp_path) == [None, None]
     assert faulty.requests.count(("GET", "/api/whoami-v2")) == 1  # the answered process asked once for both checks
+    faulty.stall("/api/whoami-v2", 3.0)  # no answer within HF_HUB_ETAG_TIMEOUT: a warning too, not a hang
+    assert errors(faulty, tmp_path / "hf", [("check", "user/mine")], tmp_path, HF_HUB_ETAG_TIMEOUT="1") == [None]
 
 
 def test_the_emulator_refuses_writes_the_hub_refuses(faulty, tmp_path):
