@@ -42,12 +42,13 @@ def compact(log: str) -> str:
 
 def timed(argv: list[str], log: Path, tmp: Path) -> float:
     """Run `argv` with its output in `log`; its wall time in seconds (a failure ends the script with its log). The
-    log keeps each progress bar's last state, and names the temporary folder `tmp` as `outputs`, the README's."""
+    log keeps each progress bar's last state, names the temporary folder `tmp` as `outputs` (the README's) and the
+    Python environment as `<venv>`."""
     start = time.perf_counter()
     with log.open("w") as out:
         code = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT).returncode
     seconds = time.perf_counter() - start
-    log.write_text(compact(log.read_text(errors="replace").replace(str(tmp), "outputs")))
+    log.write_text(compact(log.read_text(errors="replace").replace(str(tmp), "outputs").replace(sys.prefix, "<venv>")))
     if code != 0:
         sys.exit(f"{shlex.join(argv)} exited {code}; see {log}")
     return seconds

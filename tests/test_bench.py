@@ -638,3 +638,5 @@ def test_the_kept_quick_start_logs_hold_the_returns_of_its_json(monkeypatch):
     evals, _ = parse_log((kept / "train.log").read_text())
     assert [(e["step"], e["return"]) for e in evals] == [(e["step"], e["return"]) for e in record["train"]["evals"]]
     assert f"'avg_sum_reward': {record['eval']['return']!r}" in (kept / "eval.log").read_text()
+    for log in ("train.log", "eval.log"):
+        assert not re.search(r"/(?:work|tmp|home|root|Users|mnt|var)/", (kept / log).read_text()), log  # no local path
