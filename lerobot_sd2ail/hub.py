@@ -244,7 +244,7 @@ def check_can_push(what: str, repo_id: str | None) -> None:
         raise InputError(f"{what}: the Hugging Face token of {user} is read-only; pushing needs a write token")
     namespaces = [user, *(org.get("name") for org in me.get("orgs", []) if org.get("roleInOrg") != "read")]
     namespace = repo_id.split("/")[0] if repo_id and "/" in repo_id else user  # no namespace: the user's own
-    if namespace not in namespaces:
+    if namespace.casefold() not in {n.casefold() for n in namespaces}:  # ignoring case: a wrong refusal costs a run
         raise InputError(f"{what}: the Hugging Face token is {user}'s, which cannot write to the namespace "
                          f"{namespace!r} (it can write to {', '.join(map(repr, namespaces))})")
 

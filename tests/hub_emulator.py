@@ -4,14 +4,15 @@ It speaks the endpoints the client uses: create_repo (409 when it exists), whoam
 organisations and the token's role), repo info per revision (file list, sha, `xetEnabled: false`), preupload, NDJSON
 commits, validate-yaml, the LFS batch API with PUT uploads, HEAD/GET resolve, refs, tags and branches, the file tree
 (for `upload_folder(delete_patterns=...)`) and repo deletion. Writes need `Authorization: Bearer <token>` (401
-otherwise) of a write token (READ_TOKEN's are answered 403), and a repo is created only in the token user's namespace
-or an organisation where the user's role is not read (403 otherwise); unknown repos, revisions and files answer 404
-with the Hub's `X-Error-Code`, so the client raises its own typed errors. Repos are never Xet-enabled: the Xet
-upload path of real new Hub repos cannot be exercised offline. `die_during(method, path_part)` makes the server drop
-the connection mid-request and stop listening; `fail_once(method, path_part, status)` answers the next such request
-with that HTTP error and keeps serving; `answer(path_part, status, message)` gives an error answer to every such
-request (an expired token's 401, a 403, a 5xx outage) and `stall(path_part, seconds)` a late one (the client's
-time-outs). The repositories themselves (commits, branches, tags, stored files) are modelled in tests/hub_storage.py.
+otherwise) of a write token (READ_TOKEN's are answered 403), and a repo is created, written to (commits, LFS uploads,
+tags, branches) or deleted only in the token user's namespace or an organisation where the user's role is not read (403
+otherwise; namespaces compared ignoring case); unknown repos, revisions and files answer 404 with the Hub's
+`X-Error-Code`, so the client raises its own typed errors. Repos are never Xet-enabled: the Xet upload path of real new
+Hub repos cannot be exercised offline. `die_during(method, path_part)` makes the server drop the connection mid-request
+and stop listening; `fail_once(method, path_part, status)` answers the next such request with that HTTP error and keeps
+serving; `answer(path_part, status, message)` gives an error answer to every such request (an expired token's 401, a
+403, a 5xx outage) and `stall(path_part, seconds)` a late one (the client's time-outs). The repositories themselves
+(commits, branches, tags, stored files) are modelled in tests/hub_storage.py.
 """
 
 from __future__ import annotations
@@ -167,6 +168,14 @@ class HubEmulator:
             raise HubHTTPError(401, "Invalid username or password.")
         return user
 
+    def _need_writer(self, user: str | None, namespace: str, action: str = "write to a repo") -> None:
+        """403 unless `user` may write under `namespace`: its own, or an organisation where its role is not read
+        (namespaces compared ignoring case)."""
+        self._need_user(user)
+        roles = {org.casefold(): role for org, role in self.orgs.get(user, {}).items()}
+        if namespace.casefold() != user.casefold() and roles.get(namespace.casefold(), "read") == "read":
+            raise HubHTTPError(403, f'You don\'t have the rights to {action} under the namespace "{namespace}"')
+
     def _get(self, kind: str, repo_id: str, user: str | None) -> Repo:
         repo = self.repos.get((kind, repo_id))
         if repo is None or (repo.private and user is None):
@@ -178,8 +187,7 @@ class HubEmulator:
         req = json.loads(body)
         kind = req.get("type") or "model"
         namespace = req.get("organization") or user
-        if namespace != user and self.orgs.get(user, {}).get(namespace, "read") == "read":
-            raise HubHTTPError(403, f'You don\'t have the rights to create a {kind} under the namespace "{namespace}"')
+        self._need_writer(user, namespace, f"create a {kind}")
         repo_id = f"{namespace}/{req['name']}"
         url = f"{self.url}/{PREFIX[kind]}{repo_id}"
         if (kind, repo_id) in self.repos:
@@ -191,9 +199,10 @@ class HubEmulator:
     def _delete_repo(self, user, body, **_) -> tuple[int, dict, bytes]:
         self._need_user(user)
         req = json.loads(body)
-        kind = req.get("type") or "model"
-        self._get(kind, f"{req.get('organization') or user}/{req['name']}", user)
-        del self.repos[(kind, f"{req.get('organization') or user}/{req['name']}")]
+        kind, repo_id = req.get("type") or "model", f"{req.get('organization') or user}/{req['name']}"
+        self._get(kind, repo_id, user)
+        self._need_writer(user, repo_id.split("/")[0], f"delete a {kind}")
+        del self.repos[(kind, repo_id)]
         return _json(200, {})
 
     def _whoami(self, user, headers, **_) -> tuple[int, dict, bytes]:
@@ -216,7 +225,7 @@ class HubEmulator:
         return _json(200, info)
 
     def _preupload(self, user, kinds, repo, revision, body, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
+        self._need_writer(user, repo.split("/")[0])
         self._get(KINDS[kinds], repo, user).resolve(revision)
         files = [{"path": f["path"], "shouldIgnore": False,
                   "uploadMode": "lfs" if is_lfs(f["path"], f["size"]) else "regular"}
@@ -224,7 +233,7 @@ class HubEmulator:
         return _json(200, {"files": files})
 
     def _commit(self, user, kinds, repo, revision, body, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
+        self._need_writer(user, repo.split("/")[0])
         stored = self._get(KINDS[kinds], repo, user)
         files = dict(stored.resolve(revision).files)
         lines = [json.loads(line) for line in body.splitlines() if line.strip()]
@@ -278,7 +287,7 @@ class HubEmulator:
                            "converts": []})
 
     def _create_tag(self, user, kinds, repo, revision, body, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
+        self._need_writer(user, repo.split("/")[0])
         stored = self._get(KINDS[kinds], repo, user)
         tag = json.loads(body)["tag"]
         if tag in stored.tags:
@@ -287,14 +296,14 @@ class HubEmulator:
         return _json(200, {})
 
     def _delete_tag(self, user, kinds, repo, tag, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
+        self._need_writer(user, repo.split("/")[0])
         stored = self._get(KINDS[kinds], repo, user)
         if stored.tags.pop(tag, None) is None:
             raise HubHTTPError(404, f"Invalid rev id: {tag}", "RevisionNotFound")
         return _json(200, {})
 
     def _create_branch(self, user, kinds, repo, branch, body, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
+        self._need_writer(user, repo.split("/")[0])
         stored = self._get(KINDS[kinds], repo, user)
         if branch in stored.branches:
             raise HubHTTPError(409, f"Reference refs/heads/{branch} already exists")
@@ -303,7 +312,7 @@ class HubEmulator:
         return _json(200, {})
 
     def _lfs_batch(self, user, repo, body, prefix=None, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
+        self._need_writer(user, repo.split("/")[0])
         self._get("dataset" if prefix else "model", repo, user)
         objects = []
         for obj in json.loads(body)["objects"]:

@@ -99,11 +99,12 @@ def test_a_push_is_checked_against_the_tokens_rights_before_any_work(faulty, tmp
     """The token's user may write to its own namespace and its organisations' (not where its role is read); a read
     token, another namespace and a refused token are refused by `check_can_push` (which runs before training or
     sampling), and nothing is created."""
-    writable = [("check", "user/mine"), ("check", "lab/shared"), ("check", "no-namespace")]
+    writable = [("check", "user/mine"), ("check", "lab/shared"), ("check", "no-namespace"), ("check", "User/mine"),
+                ("check", "LAB/shared")]  # namespaces compared ignoring case
     others = [("check", "someone/else"), ("check", "readers/x")]
-    assert errors(faulty, tmp_path / "hf", [*writable, *others], tmp_path) == [None, None, None, *[
+    assert errors(faulty, tmp_path / "hf", [*writable, *others], tmp_path) == [None] * 5 + [
         f"InputError: --push-to-hub {repo}: the Hugging Face token is user's, which cannot write to the namespace "
-        f"'{repo.split('/')[0]}' (it can write to 'user', 'lab')" for _, repo in others]]
+        f"'{repo.split('/')[0]}' (it can write to 'user', 'lab')" for _, repo in others]
     assert errors(faulty, tmp_path / "hf", [("check", "user/mine")], tmp_path, HF_TOKEN=READ_TOKEN) == [
         "InputError: --push-to-hub user/mine: the Hugging Face token of user is read-only; pushing needs a write token"]
     assert errors(faulty, tmp_path / "hf", [("check", "user/mine")], tmp_path, HF_TOKEN="hf_expired") == [
@@ -125,7 +126,8 @@ def test_a_hub_that_cannot_say_whose_token_it_is_does_not_stop_the_work(faulty, 
 
 
 def test_the_emulator_refuses_writes_the_hub_refuses(faulty, tmp_path):
-    """What `check_can_push` predicts holds on the emulator: a read token cannot push; another namespace is refused."""
+    """What `check_can_push` predicts holds on the emulator: a read token cannot push; another namespace is refused,
+    also where a repo of it exists (commits, tags, branches, deletion)."""
     root = local_dataset(tmp_path / "local")
     assert errors(faulty, tmp_path / "hf", [("push", "someone/else"), ("push", "lab/shared")], root) == [
         f"HubError: cannot push dataset someone/else: {faulty.url} refused the token (HTTP 403: You don't have the "
@@ -134,6 +136,27 @@ def test_the_emulator_refuses_writes_the_hub_refuses(faulty, tmp_path):
         f"HubError: cannot push dataset user/read: {faulty.url} refused the token (HTTP 403: Authorization error: "
         f"this token has read rights only); the local files at {root} are intact"]
     assert faulty.repo("dataset", "lab/shared") is not None and faulty.repo("dataset", "someone/else") is None
+    faulty.repos[("model", "someone/open")] = Repo("model", "someone/open", private=False)
+    before = faulty.repo("model", "someone/open").commit("main", {}, "initial commit").oid
+    code = """
+from huggingface_hub import HfApi
+from huggingface_hub.errors import HfHubHTTPError
+api = HfApi()
+writes = {"commit": lambda: api.upload_file(path_or_fileobj=b"x", path_in_repo="x.txt", repo_id="someone/open"),
+          "tag": lambda: api.create_tag("someone/open", tag="v1"),
+          "branch": lambda: api.create_branch("someone/open", branch="b"),
+          "delete": lambda: api.delete_repo("someone/open")}
+for name, write in writes.items():
+    try:
+        write()
+        print(name, "written")
+    except HfHubHTTPError as e:
+        print(name, e.response.status_code)
+"""
+    result = run([sys.executable, "-c", code], hub_env(faulty, tmp_path / "hf"))
+    assert result.stdout.split() == ["commit", "403", "tag", "403", "branch", "403", "delete", "403"]
+    stored = faulty.repo("model", "someone/open")  # another user's repo: no write reached it
+    assert stored.branches == {"main": before} and not stored.tags
 
 
 def test_a_push_whose_files_cannot_be_staged_is_a_one_line_error(faulty, tmp_path):
