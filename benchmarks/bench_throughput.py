@@ -3,7 +3,8 @@
 - env-steps/s of plain SAC (the same policy with the env reward), sd2ail with eager passes and sd2ail with its
   diffusion passes compiled, each a real `lerobot-train` run, and stable-baselines3 SAC beside them (`bench` extra);
 - the FLOPs of one step, counted by torch's FlopCounterMode over a real update (every matmul forward and backward),
-  the machine's sgemm rate measured in the same run, and the fraction of that FLOP floor each step reaches;
+  the machine's matmul rate in each dtype a step uses (float32; bfloat16 for the no-grad passes on a CPU with native
+  bf16) measured in the same run, and the fraction of that FLOP floor each step reaches;
 - where one update's time goes (in-process breakdown, eager);
 - both cores: one sd2ail run with two threads against two one-thread runs side by side.
 
@@ -30,6 +31,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from lerobot_sd2ail.bench import machine
 
@@ -115,12 +117,13 @@ def run_sb3(warmup: int, updates: int) -> float | None:
     return float(re.search(r"SB3_RATE ([0-9.e+]+)", out.stdout).group(1))
 
 
-def sgemm_gflops(threads: int, shape: tuple[int, int, int] = (2560, 256, 256), seconds: float = 2.0) -> float:
-    """float32 matmul rate at the diffusion passes' dominant shape (rows x hidden x hidden)."""
+def gemm_gflops(threads: int, dtype: torch.dtype = torch.float32, shape: tuple[int, int, int] = (2560, 256, 256),
+                seconds: float = 2.0) -> float:
+    """Matmul rate in `dtype` at the diffusion passes' dominant shape (rows x hidden x hidden)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     m, k, n = shape
-    a, b, out = torch.randn(m, k), torch.randn(k, n), torch.empty(m, n)
+    a, b, out = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype), torch.empty(m, n, dtype=dtype)
     for _ in range(5):
         torch.mm(a, b, out=out)
     calls, start = 0, time.perf_counter()
@@ -154,17 +157,37 @@ def one_step(policy, optimizer) -> None:
     policy.update()
 
 
-def count_flops(root: Path, warmup: int, **overrides) -> float:
-    """FLOPs of one update once pseudo-experts exist, counted by FlopCounterMode (matmuls, forward and backward)."""
-    from torch.utils.flop_counter import FlopCounterMode
+class DtypeFlopCounter(FlopCounterMode):
+    """FlopCounterMode that also sums each counted op's FLOPs by the dtype of its output (float32, bfloat16)."""
 
+    def __init__(self) -> None:
+        super().__init__(display=False)
+        self.by_dtype: dict[str, int] = defaultdict(int)
+
+    def _count_flops(self, func_packet, out, args, kwargs):
+        if func_packet in self.flop_registry:
+            first = out[0] if isinstance(out, (tuple, list)) else out
+            flops = self.flop_registry[func_packet](*args, **kwargs, out_val=out)
+            self.by_dtype[str(first.dtype).removeprefix("torch.")] += flops
+        return super()._count_flops(func_packet, out, args, kwargs)
+
+
+def count_flops(root: Path, warmup: int, **overrides) -> dict[str, float]:
+    """FLOPs of one update once pseudo-experts exist, by dtype, counted by FlopCounterMode (matmuls, forward and
+    backward)."""
     policy, optimizer = in_process_policy(root, warmup, **overrides)
     for _ in range(warmup + 20):
         one_step(policy, optimizer)
-    counter = FlopCounterMode(display=False)
+    counter = DtypeFlopCounter()
     with counter:
         one_step(policy, optimizer)
-    return float(counter.get_total_flops())
+    assert sum(counter.by_dtype.values()) == counter.get_total_flops()
+    return {dtype: float(flops) for dtype, flops in counter.by_dtype.items()}
+
+
+def floor_seconds(flops: dict[str, float], rates: dict[str, float]) -> float:
+    """Time the counted FLOPs take at the measured matmul rate of their dtype (GFLOP/s)."""
+    return sum(n / (rates[dtype] * 1e9) for dtype, n in flops.items())
 
 
 def breakdown(root: Path, warmup: int, updates: int, **overrides) -> dict[str, float]:
@@ -224,7 +247,7 @@ def main() -> None:
     root = args.dataset_root.resolve()
     if args.device != "cpu":
         return gpu_main(args, root)
-    sgemm_before = sgemm_gflops(1)
+    sgemm_before = gemm_gflops(1)
     sb3_before = run_sb3(args.warmup, args.sac_updates)
     results = {}
     for name, extra in VARIANTS.items():
@@ -232,13 +255,17 @@ def main() -> None:
         results[name] = finish(lerobot_train(extra, root, args.warmup, updates))
         print(f"{name}: {results[name]['env_steps_per_s']:.1f} env-steps/s through lerobot-train")
     sb3_after = run_sb3(args.warmup, args.sac_updates)
-    sgemm = statistics.mean([sgemm_before, sgemm_gflops(1)])
+    sgemm = statistics.mean([sgemm_before, gemm_gflops(1)])
     flops = {"sd2ail": count_flops(root, 300), "plain_sac": count_flops(root, 300, reward_source="env")}
+    rates = {"float32": sgemm}
+    if "bfloat16" in flops["sd2ail"]:  # the no-grad passes on a CPU with native bf16
+        rates["bfloat16"] = gemm_gflops(1, torch.bfloat16)
     parts = {"sd2ail": breakdown(root, 300, 200), "plain_sac": breakdown(root, 300, 500, reward_source="env")}
     for name, r in results.items():
         kind = "plain_sac" if name == "plain_sac" else "sd2ail"
-        r["gflop_per_step"] = flops[kind] / 1e9
-        r["flop_floor_fraction"] = flops[kind] * r["env_steps_per_s"] / (sgemm * 1e9)  # floor time / step time
+        r["gflop_per_step"] = sum(flops[kind].values()) / 1e9
+        r["gflop_per_step_by_dtype"] = {dtype: n / 1e9 for dtype, n in flops[kind].items()}
+        r["flop_floor_fraction"] = floor_seconds(flops[kind], rates) * r["env_steps_per_s"]  # floor / step time
         r["breakdown_ms"] = parts[kind] if name != "sd2ail_compiled" else None
     sb3 = [r for r in (sb3_before, sb3_after) if r is not None]
     plain = results["plain_sac"]["env_steps_per_s"]
@@ -249,7 +276,8 @@ def main() -> None:
         "dataset_root": os.path.relpath(root, REPO),
         "warmup_steps": args.warmup,
         "sgemm_gflops_one_thread": sgemm,
-        "sgemm_gflops_two_threads": sgemm_gflops(2),
+        "sgemm_gflops_two_threads": gemm_gflops(2),
+        "bf16_gemm_gflops_one_thread": rates.get("bfloat16"),
         "sb3_sac_env_steps_per_s": sb3,
         "variants": results,
         "sd2ail_over_plain_sac": best / plain,
@@ -295,8 +323,10 @@ def gpu_main(args: argparse.Namespace, root: Path) -> None:
 
 def print_table(report: dict) -> None:
     m = report["machine"]
+    bf16 = report["bf16_gemm_gflops_one_thread"]
     print(f"\n{m['cpu']} ({', '.join(m['cpu_flags'])}), torch {m['torch']}, sgemm "
-          f"{report['sgemm_gflops_one_thread']:.1f} GFLOP/s on one thread")
+          f"{report['sgemm_gflops_one_thread']:.1f} GFLOP/s on one thread"
+          + (f", bf16 gemm {bf16:.1f}" if bf16 else ""))
     print(f"{'run':<18} {'env-steps/s':>12} {'GFLOP/step':>11} {'of FLOP floor':>14}")
     for name, r in report["variants"].items():
         floor = r["flop_floor_fraction"]

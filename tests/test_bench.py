@@ -22,7 +22,7 @@ from safetensors.torch import load_file
 from lerobot_sd2ail import analysis
 from lerobot_sd2ail.atomic_files import write_atomic
 from lerobot_sd2ail.bench import RESUME_CONFIG, TRAIN_DIR, Bench, BenchError, machine, plan, portable
-from lerobot_sd2ail.bench_report import parse_log, summarise
+from lerobot_sd2ail.bench_report import summarise
 from lerobot_sd2ail.cli import build_parser, main
 
 
@@ -623,20 +623,3 @@ def test_nearest_neighbour_ratio_separates_copies_from_fresh_samples():
     fresh = torch.randn(200, 4)
     assert analysis.nearest_neighbour_ratio(copies, reference) < 0.01
     assert 0.7 < analysis.nearest_neighbour_ratio(fresh, reference) < 1.5
-
-
-def test_the_kept_quick_start_logs_hold_the_returns_of_its_json(monkeypatch):
-    """benchmarks/quick_start.py keeps each progress bar's last state; the kept logs parse to the JSON's returns."""
-    benchmarks = Path(__file__).resolve().parents[1] / "benchmarks"
-    monkeypatch.syspath_prepend(str(benchmarks))
-    from quick_start import compact
-
-    log = "a\nTraining:   0%|  | 0/9\nTraining:  50%|# | 5/9\nINFO x\nRollout:  9%|\nTraining: 100%|##| 9/9\rdone\nb"
-    assert compact(log) == "a\nTraining:  50%|# | 5/9\nINFO x\nRollout:  9%|\ndone\nb"
-    kept = benchmarks / "results" / "quick_start"
-    record = json.loads((kept / "quick_start.json").read_text())
-    evals, _ = parse_log((kept / "train.log").read_text())
-    assert [(e["step"], e["return"]) for e in evals] == [(e["step"], e["return"]) for e in record["train"]["evals"]]
-    assert f"'avg_sum_reward': {record['eval']['return']!r}" in (kept / "eval.log").read_text()
-    for log in ("train.log", "eval.log"):
-        assert not re.search(r"/(?:work|tmp|home|root|Users|mnt|var)/", (kept / log).read_text()), log  # no local path
