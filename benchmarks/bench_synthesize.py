@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from lerobot_sd2ail.bench import machine, relative
-from lerobot_sd2ail.hub import read_summary
+from lerobot_sd2ail.checkpoint_extras import read_summary
 
 BIN = Path(sys.executable).parent
 RUN_DIR = Path("outputs/bench_synthesize/hopper_expert_run")

@@ -33,7 +33,7 @@ from bundle_expert import (
 )
 
 from lerobot_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.hub import read_summary
+from lerobot_sd2ail.checkpoint_extras import read_summary
 from lerobot_sd2ail.model_card import render_model_card
 
 

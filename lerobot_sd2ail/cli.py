@@ -173,7 +173,7 @@ def _load_sd2ail(spec: str) -> tuple[Any, Path, str]:
 
 
 def run_synthesize(args: argparse.Namespace) -> int:
-    from lerobot_sd2ail import hub, synthetic
+    from lerobot_sd2ail import checkpoint_extras, hub, synthetic
 
     root = _output_root(args)
     check_new_root(root)
@@ -186,15 +186,15 @@ def run_synthesize(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     tune_allocator()  # every candidate batch frees and re-allocates the same activations
     policy, local, source = _load_sd2ail(args.policy_path)
-    summary = hub.read_summary(local)
+    summary = checkpoint_extras.read_summary(local)
     tau, tau_source = args.tau, "--tau"
     if tau is None:
         if "tau" not in summary:
-            raise DatasetValidationError(f"{source} records no tau ({hub.SUMMARY_FILE}): pass --tau")
+            raise DatasetValidationError(f"{source} records no tau ({checkpoint_extras.SUMMARY_FILE}): pass --tau")
         tau, tau_source = summary["tau"], f"mean D of the checkpoint's {summary['tau_frames']} real expert frames"
         if not (isinstance(tau, float) and 0.0 < tau < 1.0):
-            raise DatasetValidationError(f"{source} records tau = {tau} ({hub.SUMMARY_FILE}), not in (0, 1): "
-                                         "pass --tau")
+            raise DatasetValidationError(f"{source} records tau = {tau} ({checkpoint_extras.SUMMARY_FILE}), not in "
+                                         "(0, 1): pass --tau")
     step = int(summary.get("step", synthetic.UNKNOWN_STEP))
     start_frames, start_source = _start_frames(args, policy, source, summary)
     set_seed(args.seed)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 from huggingface_hub import ModelCard, ModelCardData
 
 from lerobot_sd2ail import internals, synthetic
-from lerobot_sd2ail.hub import checkpoint_summary
+from lerobot_sd2ail.checkpoint_extras import checkpoint_summary
 
 if TYPE_CHECKING:
     from lerobot_sd2ail.protocols import TrainedPolicy

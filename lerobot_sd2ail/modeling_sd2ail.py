@@ -17,16 +17,11 @@ from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from torch import Tensor
 
 from lerobot_sd2ail import internals
+from lerobot_sd2ail.checkpoint_extras import write_checkpoint_extras
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.context import TrainContext, find_train_context, resolve_task, warn_if_steps_changed
 from lerobot_sd2ail.datasets import ExpertArrays, load_expert_arrays
-from lerobot_sd2ail.hub import (
-    check_can_push,
-    hub_errors,
-    load_pseudo_seed,
-    push_pseudo_export,
-    write_checkpoint_extras,
-)
+from lerobot_sd2ail.hub import check_can_push, hub_errors, load_pseudo_seed, push_pseudo_export
 from lerobot_sd2ail.learner import Learner
 from lerobot_sd2ail.model import SD2AILModel
 from lerobot_sd2ail.model_card import render_model_card

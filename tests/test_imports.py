@@ -76,7 +76,7 @@ LAYERS = {
     "LeRobot config": ["configuration_sd2ail", "processor_sd2ail", "preflight"],
     "model": ["model"],
     "training": ["context", "collector", "run_metrics", "run_state", "signals", "online", "learner"],
-    "IO": ["protocols", "synthetic", "hub", "model_card", "recording", "converters"],
+    "IO": ["protocols", "synthetic", "checkpoint_extras", "hub", "model_card", "recording", "converters"],
     "LeRobot policy": ["modeling_sd2ail", ""],
     "tools": ["train_args", "cli", "bench_inputs", "bench", "bench_report"],
 }

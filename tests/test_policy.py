@@ -375,12 +375,12 @@ def test_an_update_weights_its_bce_by_pedr_refreshes_its_batchs_priorities_and_m
 
 
 def test_an_earlier_pseudo_export_stays_until_the_next_one_is_complete(hopper_demos, tmp_path, monkeypatch):
-    from lerobot_sd2ail import hub, synthetic
+    from lerobot_sd2ail import checkpoint_extras, synthetic
 
     policy = make(hopper_demos)
     train_steps(policy, 30)
     root = tmp_path / "pseudo_experts"
-    hub.export_pseudo_experts(policy, root, "a test", {"step": 30})
+    checkpoint_extras.export_pseudo_experts(policy, root, "a test", {"step": 30})
     first = synthetic.read_pseudo_expert_dataset(root, "Hopper-v5")
     files = sorted(p.relative_to(root) for p in root.rglob("*"))
 
@@ -390,11 +390,11 @@ def test_an_earlier_pseudo_export_stays_until_the_next_one_is_complete(hopper_de
     with monkeypatch.context() as m:
         m.setattr(synthetic, "write_pseudo_expert_dataset", fail)
         with pytest.raises(RuntimeError, match="disk full"):
-            hub.export_pseudo_experts(policy, root, "a test", {"step": 40})
+            checkpoint_extras.export_pseudo_experts(policy, root, "a test", {"step": 40})
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == files
     assert np.array_equal(synthetic.read_pseudo_expert_dataset(root, "Hopper-v5").observations, first.observations)
     train_steps(policy, 10)
-    hub.export_pseudo_experts(policy, root, "a test", {"step": 40})
+    checkpoint_extras.export_pseudo_experts(policy, root, "a test", {"step": 40})
     assert len(synthetic.read_pseudo_expert_dataset(root, "Hopper-v5")) > len(first)
     assert [p.name for p in tmp_path.iterdir()] == ["pseudo_experts"]  # no staged or earlier copy left
 
