@@ -158,7 +158,9 @@ def one_step(policy, optimizer) -> None:
 
 
 class DtypeFlopCounter(FlopCounterMode):
-    """FlopCounterMode that also sums each counted op's FLOPs by the dtype of its output (float32, bfloat16)."""
+    """FlopCounterMode that also sums each counted op's FLOPs by the dtype of its first tensor input (float32;
+    bfloat16 under autocast). Overrides FlopCounterMode's private `_count_flops`: `count_flops` checks that the sum
+    by dtype equals the total, so a torch whose counter no longer calls it fails loudly."""
 
     def __init__(self) -> None:
         super().__init__(display=False)
@@ -166,7 +168,7 @@ class DtypeFlopCounter(FlopCounterMode):
 
     def _count_flops(self, func_packet, out, args, kwargs):
         if func_packet in self.flop_registry:
-            first = out[0] if isinstance(out, (tuple, list)) else out
+            first = next(a for a in args if isinstance(a, torch.Tensor))
             flops = self.flop_registry[func_packet](*args, **kwargs, out_val=out)
             self.by_dtype[str(first.dtype).removeprefix("torch.")] += flops
         return super()._count_flops(func_packet, out, args, kwargs)
@@ -257,9 +259,9 @@ def main() -> None:
     sb3_after = run_sb3(args.warmup, args.sac_updates)
     sgemm = statistics.mean([sgemm_before, gemm_gflops(1)])
     flops = {"sd2ail": count_flops(root, 300), "plain_sac": count_flops(root, 300, reward_source="env")}
-    rates = {"float32": sgemm}
-    if "bfloat16" in flops["sd2ail"]:  # the no-grad passes on a CPU with native bf16
-        rates["bfloat16"] = gemm_gflops(1, torch.bfloat16)
+    rates = {"float32": sgemm}  # and each other dtype a step runs, e.g. bfloat16 passes on a CPU with native bf16
+    for dtype in {d for counted in flops.values() for d in counted} - set(rates):
+        rates[dtype] = gemm_gflops(1, getattr(torch, dtype))
     parts = {"sd2ail": breakdown(root, 300, 200), "plain_sac": breakdown(root, 300, 500, reward_source="env")}
     for name, r in results.items():
         kind = "plain_sac" if name == "plain_sac" else "sd2ail"

@@ -158,7 +158,8 @@ def check_can_push(what: str, repo_id: str | None) -> None:
     user = me.get("name", "?")
     if me.get("auth", {}).get("accessToken", {}).get("role") == "read":
         raise InputError(f"{what}: the Hugging Face token of {user} is read-only; pushing needs a write token")
-    namespaces = [user, *(org.get("name") for org in me.get("orgs", []) if org.get("roleInOrg") != "read")]
+    orgs = [org for org in me.get("orgs", []) if org.get("name") and org.get("roleInOrg") != "read"]
+    namespaces = [user, *(org["name"] for org in orgs)]
     namespace = repo_id.split("/")[0] if repo_id and "/" in repo_id else user  # no namespace: the user's own
     if namespace.casefold() not in {n.casefold() for n in namespaces}:  # ignoring case: a wrong refusal costs a run
         raise InputError(f"{what}: the Hugging Face token is {user}'s, which cannot write to the namespace "

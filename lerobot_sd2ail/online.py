@@ -1,8 +1,8 @@
 """The online run inside lerobot-train: buffers, the env, admission of pseudo-experts, logging and resume state.
 
 The learner (`learner.py`) computes the losses of one update from what the run samples; the run owns everything
-else a training process keeps between updates. `hub.py` and `synthetic.py` read a run through its public
-methods (`expert_frames`, `pseudo_contents`, `summary`).
+else a training process keeps between updates. `checkpoint_extras.py` and `synthetic.py` read a run through its
+public methods (`expert_frames`, `pseudo_contents`, `summary`).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""What data and Hub IO (`synthetic.py`, `hub.py`) read from an SD2AIL policy.
+"""What data and Hub IO (`synthetic.py`, `checkpoint_extras.py`, `hub.py`) read from an SD2AIL policy.
 
 `SD2AILPolicy` (modeling_sd2ail.py) is the one implementation; the IO modules are typed against this interface so
 that the policy, which calls them from LeRobot's save and push hooks, is the only side that imports the other.

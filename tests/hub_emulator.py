@@ -200,8 +200,8 @@ class HubEmulator:
         self._need_user(user)
         req = json.loads(body)
         kind, repo_id = req.get("type") or "model", f"{req.get('organization') or user}/{req['name']}"
-        self._get(kind, repo_id, user)
         self._need_writer(user, repo_id.split("/")[0], f"delete a {kind}")
+        self._get(kind, repo_id, user)
         del self.repos[(kind, repo_id)]
         return _json(200, {})
 

@@ -29,7 +29,9 @@ def test_flops_are_counted_by_the_dtype_that_runs_them_and_each_dtype_meets_its_
     with counter:
         (a @ b).sum().backward()  # forward, and the gradient of a: 2 products in float32
         a.detach().bfloat16() @ b.bfloat16()  # 1 product in bfloat16
-    assert dict(counter.by_dtype) == {"float32": 2 * (2 * m * k * n), "bfloat16": 2 * m * k * n}
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            a @ b  # 1 more: float32 tensors, run in bfloat16 by autocast (the no-grad diffusion passes)
+    assert dict(counter.by_dtype) == {"float32": 2 * (2 * m * k * n), "bfloat16": 2 * (2 * m * k * n)}
     assert floor_seconds({"float32": 4e9, "bfloat16": 6e9}, {"float32": 2.0, "bfloat16": 3.0}) == pytest.approx(4.0)
 
 

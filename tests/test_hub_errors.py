@@ -137,15 +137,22 @@ def test_the_emulator_refuses_writes_the_hub_refuses(faulty, tmp_path):
         f"this token has read rights only); the local files at {root} are intact"]
     assert faulty.repo("dataset", "lab/shared") is not None and faulty.repo("dataset", "someone/else") is None
     faulty.repos[("model", "someone/open")] = Repo("model", "someone/open", private=False)
-    before = faulty.repo("model", "someone/open").commit("main", {}, "initial commit").oid
+    before = faulty.repo("model", "someone/open").commit("main", {"x.txt": StoredFile(b"x", lfs=False)}, "x").oid
+    faulty.repo("model", "someone/open").tags["v0"] = before
     code = """
-from huggingface_hub import HfApi
+from huggingface_hub import CommitOperationDelete, HfApi, constants
 from huggingface_hub.errors import HfHubHTTPError
-api = HfApi()
-writes = {"commit": lambda: api.upload_file(path_or_fileobj=b"x", path_in_repo="x.txt", repo_id="someone/open"),
-          "tag": lambda: api.create_tag("someone/open", tag="v1"),
-          "branch": lambda: api.create_branch("someone/open", branch="b"),
-          "delete": lambda: api.delete_repo("someone/open")}
+from huggingface_hub.utils import build_hf_headers, get_session, hf_raise_for_status
+api, repo = HfApi(), "someone/open"
+lfs = {"operation": "upload", "transfers": ["basic"], "objects": [{"oid": "0" * 64, "size": 1}]}
+batch = f"{constants.ENDPOINT}/{repo}.git/info/lfs/objects/batch"
+writes = {"upload": lambda: api.upload_file(path_or_fileobj=b"y", path_in_repo="y.txt", repo_id=repo),  # preupload
+          "commit": lambda: api.create_commit(repo, [CommitOperationDelete("x.txt")], commit_message="rm"),
+          "lfs": lambda: hf_raise_for_status(get_session().post(batch, headers=build_hf_headers(), json=lfs)),
+          "tag": lambda: api.create_tag(repo, tag="v1"),
+          "untag": lambda: api.delete_tag(repo, tag="v0"),
+          "branch": lambda: api.create_branch(repo, branch="b"),
+          "delete": lambda: api.delete_repo(repo)}
 for name, write in writes.items():
     try:
         write()
@@ -154,9 +161,10 @@ for name, write in writes.items():
         print(name, e.response.status_code)
 """
     result = run([sys.executable, "-c", code], hub_env(faulty, tmp_path / "hf"))
-    assert result.stdout.split() == ["commit", "403", "tag", "403", "branch", "403", "delete", "403"]
+    assert result.stdout.split() == [w for name in ("upload", "commit", "lfs", "tag", "untag", "branch", "delete")
+                                     for w in (name, "403")]
     stored = faulty.repo("model", "someone/open")  # another user's repo: no write reached it
-    assert stored.branches == {"main": before} and not stored.tags
+    assert stored.branches == {"main": before} and stored.tags == {"v0": before}
 
 
 def test_a_push_whose_files_cannot_be_staged_is_a_one_line_error(faulty, tmp_path):
