@@ -183,7 +183,6 @@ class HubEmulator:
         return repo
 
     def _create_repo(self, user, body, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
         req = json.loads(body)
         kind = req.get("type") or "model"
         namespace = req.get("organization") or user
@@ -197,7 +196,6 @@ class HubEmulator:
         return _json(200, {"url": url, "name": repo_id})
 
     def _delete_repo(self, user, body, **_) -> tuple[int, dict, bytes]:
-        self._need_user(user)
         req = json.loads(body)
         kind, repo_id = req.get("type") or "model", f"{req.get('organization') or user}/{req['name']}"
         self._need_writer(user, repo_id.split("/")[0], f"delete a {kind}")
