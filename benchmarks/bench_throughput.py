@@ -8,9 +8,15 @@
 - where one update's time goes (in-process breakdown, eager);
 - both cores: one sd2ail run with two threads against two one-thread runs side by side.
 
+`--cpu-float32-linear onednn` runs every lerobot-train run and in-process policy with
+`--policy.cpu_float32_linear=onednn` (float32 linear layers through oneDNN); the float32 part of the floor then
+counts at oneDNN's float32 linear rate, measured in the same run (the FLOPs are counted on the default route, where
+FlopCounterMode sees each product).
+
 Prints a table and writes a JSON naming the machine and the command.
 
 usage: python benchmarks/bench_throughput.py [--dataset-root data/hopper_expert] [--out FILE] [--device cuda]
+       [--cpu-float32-linear aten|onednn]
 Run it on a quiet machine: other processes on a 2-core machine slow every number here by up to 2x. With
 `--device cuda` the lerobot-train runs train on the GPU (SB3, the FLOP floor and the core study are left out) and the
 JSON records the GPU's name and each run's peak GPU memory.
@@ -73,7 +79,8 @@ def cpu_flags() -> list[str]:
 
 
 def lerobot_train(
-    extra: list[str], root: Path, warmup: int, updates: int, threads: int = 1, device: str = "cpu"
+    extra: list[str], root: Path, warmup: int, updates: int, threads: int = 1, device: str = "cpu",
+    linear: str = "aten",
 ) -> subprocess.Popen:
     """Start one lerobot-train run at the preset's settings; its log goes to a temporary folder."""
     tmp = Path(tempfile.mkdtemp(prefix="sd2ail-bench-"))
@@ -83,7 +90,8 @@ def lerobot_train(
         f"--dataset.repo_id=local/{root.name}", f"--dataset.root={root}", f"--policy.warmup_steps={warmup}",
         f"--policy.log_freq={log_freq}", f"--log_freq={log_freq}", f"--steps={warmup + updates}",
         f"--policy.torch_threads={threads}", f"--policy.device={device}", "--eval_freq=0",
-        f"--save_freq={10 * (warmup + updates)}", f"--output_dir={tmp}/run", *extra,
+        f"--save_freq={10 * (warmup + updates)}", f"--output_dir={tmp}/run",
+        f"--policy.cpu_float32_linear={linear}", *extra,
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     log = (tmp / "log.txt").open("w")
@@ -134,6 +142,27 @@ def gemm_gflops(threads: int, dtype: torch.dtype = torch.float32, shape: tuple[i
     return 2 * m * k * n * calls / (time.perf_counter() - start) / 1e9
 
 
+def onednn_linear_gflops(shape: tuple[int, int, int] = (2560, 256, 256), seconds: float = 2.0) -> float | None:
+    """One thread's float32 rate of the oneDNN route (`lerobot_sd2ail.cpu_linear`) at the same shape, x W^T with W
+    (out, in) as nn.Linear holds it; None where this torch has no oneDNN linear."""
+    from lerobot_sd2ail.cpu_linear import linear, onednn_available
+
+    if not onednn_available():
+        return None
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    m, k, n = shape
+    x, w = torch.randn(m, k), torch.randn(n, k)
+    for _ in range(5):
+        linear(x, w, None, "onednn")
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        linear(x, w, None, "onednn")
+        calls += 1
+    torch.set_num_threads(previous)
+    return 2 * m * k * n * calls / (time.perf_counter() - start) / 1e9
+
+
 def in_process_policy(root: Path, warmup: int, **overrides):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
@@ -176,8 +205,8 @@ class DtypeFlopCounter(FlopCounterMode):
 
 def count_flops(root: Path, warmup: int, **overrides) -> dict[str, float]:
     """FLOPs of one update once pseudo-experts exist, by dtype, counted by FlopCounterMode (matmuls, forward and
-    backward)."""
-    policy, optimizer = in_process_policy(root, warmup, **overrides)
+    backward) on the default linear route, whose products it sees."""
+    policy, optimizer = in_process_policy(root, warmup, **{**overrides, "cpu_float32_linear": "aten"})
     for _ in range(warmup + 20):
         one_step(policy, optimizer)
     counter = DtypeFlopCounter()
@@ -226,10 +255,10 @@ def breakdown(root: Path, warmup: int, updates: int, **overrides) -> dict[str, f
     return {label: seconds / updates * 1e3 for label, seconds in totals.items()}
 
 
-def cores(root: Path, warmup: int, updates: int) -> dict[str, float]:
+def cores(root: Path, warmup: int, updates: int, linear: str) -> dict[str, float]:
     """Compiled sd2ail: one run with two threads, then two one-thread runs at once (aggregate env-steps/s)."""
-    two_threads = finish(lerobot_train(VARIANTS["sd2ail_compiled"], root, warmup, updates, threads=2))
-    pair = [lerobot_train(VARIANTS["sd2ail_compiled"], root, warmup, updates) for _ in range(2)]
+    two_threads = finish(lerobot_train(VARIANTS["sd2ail_compiled"], root, warmup, updates, threads=2, linear=linear))
+    pair = [lerobot_train(VARIANTS["sd2ail_compiled"], root, warmup, updates, linear=linear) for _ in range(2)]
     side_by_side = [finish(p)["env_steps_per_s"] for p in pair]
     return {"one_run_two_threads": two_threads["env_steps_per_s"], "two_runs_one_thread_each": side_by_side,
             "two_runs_aggregate": sum(side_by_side)}
@@ -243,26 +272,33 @@ def main() -> None:
     parser.add_argument("--sd2ail-updates", type=int, default=2000)
     parser.add_argument("--no-cores", action="store_true", help="skip the two-core comparison")
     parser.add_argument("--device", default="cpu", help="--policy.device of the lerobot-train runs (cpu or cuda)")
+    parser.add_argument("--cpu-float32-linear", choices=("aten", "onednn"), default="aten",
+                        help="--policy.cpu_float32_linear of every run (float32 linear layers on the CPU)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/throughput/throughput.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     root = args.dataset_root.resolve()
     if args.device != "cpu":
         return gpu_main(args, root)
-    sgemm_before = gemm_gflops(1)
+    linear = args.cpu_float32_linear
+    sgemm_before, onednn_before = gemm_gflops(1), onednn_linear_gflops()
     sb3_before = run_sb3(args.warmup, args.sac_updates)
     results = {}
     for name, extra in VARIANTS.items():
         updates = args.sac_updates if name == "plain_sac" else args.sd2ail_updates
-        results[name] = finish(lerobot_train(extra, root, args.warmup, updates))
+        results[name] = finish(lerobot_train(extra, root, args.warmup, updates, linear=linear))
         print(f"{name}: {results[name]['env_steps_per_s']:.1f} env-steps/s through lerobot-train")
     sb3_after = run_sb3(args.warmup, args.sac_updates)
     sgemm = statistics.mean([sgemm_before, gemm_gflops(1)])
+    onednn = statistics.mean([onednn_before, onednn_linear_gflops()]) if onednn_before else None
     flops = {"sd2ail": count_flops(root, 300), "plain_sac": count_flops(root, 300, reward_source="env")}
-    rates = {"float32": sgemm}  # and each other dtype a step runs, e.g. bfloat16 passes on a CPU with native bf16
+    # float32 at the rate of the route the runs take; each other dtype a step runs (e.g. bfloat16 passes on a CPU
+    # with native bf16) at its own matmul rate
+    rates = {"float32": onednn if linear == "onednn" else sgemm}
     for dtype in {d for counted in flops.values() for d in counted} - set(rates):
         rates[dtype] = gemm_gflops(1, getattr(torch, dtype))
-    parts = {"sd2ail": breakdown(root, 300, 200), "plain_sac": breakdown(root, 300, 500, reward_source="env")}
+    parts = {"sd2ail": breakdown(root, 300, 200, cpu_float32_linear=linear),
+             "plain_sac": breakdown(root, 300, 500, reward_source="env", cpu_float32_linear=linear)}
     for name, r in results.items():
         kind = "plain_sac" if name == "plain_sac" else "sd2ail"
         r["gflop_per_step"] = sum(flops[kind].values()) / 1e9
@@ -275,16 +311,18 @@ def main() -> None:
     report = {
         "task": "Hopper-v5",
         "settings": "configs/sd2ail_hopper.json (paper settings), one torch thread, batch_size=1, num_workers=0",
+        "cpu_float32_linear": linear,
         "dataset_root": os.path.relpath(root, REPO),
         "warmup_steps": args.warmup,
         "sgemm_gflops_one_thread": sgemm,
         "sgemm_gflops_two_threads": gemm_gflops(2),
+        "onednn_float32_linear_gflops_one_thread": onednn,
         "bf16_gemm_gflops_one_thread": rates.get("bfloat16"),
         "sb3_sac_env_steps_per_s": sb3,
         "variants": results,
         "sd2ail_over_plain_sac": best / plain,
         "plain_sac_over_sb3": plain / statistics.mean(sb3) if sb3 else None,
-        "cores": None if args.no_cores else cores(root, args.warmup, args.sd2ail_updates),
+        "cores": None if args.no_cores else cores(root, args.warmup, args.sd2ail_updates, linear),
         "command": " ".join(["python", *sys.argv]),
         "machine": {**machine(), "cpu_flags": cpu_flags(), "cores": os.cpu_count()},
         "date": time.strftime("%Y-%m-%d"),
@@ -326,9 +364,11 @@ def gpu_main(args: argparse.Namespace, root: Path) -> None:
 def print_table(report: dict) -> None:
     m = report["machine"]
     bf16 = report["bf16_gemm_gflops_one_thread"]
+    onednn = report.get("onednn_float32_linear_gflops_one_thread")
     print(f"\n{m['cpu']} ({', '.join(m['cpu_flags'])}), torch {m['torch']}, sgemm "
           f"{report['sgemm_gflops_one_thread']:.1f} GFLOP/s on one thread"
-          + (f", bf16 gemm {bf16:.1f}" if bf16 else ""))
+          + (f", oneDNN float32 linear {onednn:.1f}" if onednn else "") + (f", bf16 gemm {bf16:.1f}" if bf16 else "")
+          + f"; float32 linear layers: {report.get('cpu_float32_linear', 'aten')}")
     print(f"{'run':<18} {'env-steps/s':>12} {'GFLOP/step':>11} {'of FLOP floor':>14}")
     for name, r in report["variants"].items():
         floor = r["flop_floor_fraction"]

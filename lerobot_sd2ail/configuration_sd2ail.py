@@ -17,6 +17,7 @@ from lerobot.optim.optimizers import AdamConfig, OptimizerConfig, OptimizerParam
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_sd2ail import internals
+from lerobot_sd2ail.cpu_linear import LINEAR_BACKENDS
 from lerobot_sd2ail.envs import time_limit_in
 from lerobot_sd2ail.errors import ConfigError
 from lerobot_sd2ail.preflight import check_dataset_selection
@@ -223,6 +224,10 @@ class SD2AILConfig(PreTrainedConfig):
     # only in runs of at least COMPILE_MIN_STEPS --steps, where the ~1 min of compilation pays for itself. Falls
     # back to eager passes where torch.compile does not work; float results differ from eager in the last bits
     compile_model: bool | None = None
+    # float32 linear layers on the CPU (forward and backward, every network): "aten" = torch's default BLAS (MKL on
+    # x86); "onednn" = oneDNN's kernels, about 2x MKL's rate where MKL takes its AVX2 path on a CPU with AVX-512
+    # (AMD EPYC); the same products, float results differ in the last bits (lerobot_sd2ail/cpu_linear.py)
+    cpu_float32_linear: str = "aten"
 
     # --- logging ---
     log_freq: int = 1000  # console/wandb log of SD2AIL metrics every N updates (0: never)
@@ -263,6 +268,8 @@ class SD2AILConfig(PreTrainedConfig):
             raise ConfigError(
                 f"disc_inference_precision must be one of {INFERENCE_PRECISIONS}, got '{self.disc_inference_precision}'"
             )
+        if self.cpu_float32_linear not in LINEAR_BACKENDS:
+            raise ConfigError(f"cpu_float32_linear must be one of {LINEAR_BACKENDS}, got '{self.cpu_float32_linear}'")
         normalised = sorted(k for k, mode in self.normalization_mapping.items() if mode != NormalizationMode.IDENTITY)
         if normalised:
             mode = self.normalization_mapping[normalised[0]]

@@ -11,6 +11,7 @@ from torch import Tensor, nn
 
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.compilation import compiler_works
+from lerobot_sd2ail.cpu_linear import Linear, linear
 
 
 class _MishFunction(torch.autograd.Function):
@@ -71,21 +72,23 @@ class NoisePredictor(nn.Module):
     faster on CPU than with a gathered (rows, hidden) bias).
     """
 
+    backend: str = "aten"  # cpu_linear.set_backend: the first layer's products (the others are its Linear layers)
+
     def __init__(self, x_dim: int, steps: int, hidden_dim: int = 256, num_layers: int = 3, time_dim: int = 16):
         super().__init__()
         self.x_dim, self.steps = x_dim, steps
         self.time_mlp = nn.Sequential(
             SinusoidalTimeEmbedding(time_dim),
-            nn.Linear(time_dim, 2 * time_dim),
+            Linear(time_dim, 2 * time_dim),
             Mish(),
-            nn.Linear(2 * time_dim, time_dim),
+            Linear(2 * time_dim, time_dim),
         )
         layers: list[nn.Module] = []
         in_dim = x_dim + time_dim
         for _ in range(num_layers):
-            layers += [nn.Linear(in_dim, hidden_dim), Mish()]
+            layers += [Linear(in_dim, hidden_dim), Mish()]
             in_dim = hidden_dim
-        layers.append(nn.Linear(hidden_dim, x_dim))
+        layers.append(Linear(hidden_dim, x_dim))
         self.mid = nn.Sequential(*layers)
         self.register_buffer("onehot", torch.eye(steps), persistent=False)
 
@@ -98,11 +101,12 @@ class NoisePredictor(nn.Module):
     def forward(self, x_t: Tensor, t: Tensor | int, table: Tensor | None = None) -> Tensor:
         """Noise prediction for rows x_t at steps t (per-row steps, or one int for all rows)."""
         table = self.time_table() if table is None else table
-        w_x = self.mid[0].weight[:, : self.x_dim].t()
+        w_x = self.mid[0].weight[:, : self.x_dim]
         if isinstance(t, int):
-            h = torch.addmm(table[t], x_t, w_x)
+            h = linear(x_t, w_x, table[t], self.backend)
         else:
-            h = torch.cat([x_t, self.onehot.index_select(0, t)], 1) @ torch.cat([w_x, table], 0)
+            rows = torch.cat([x_t, self.onehot.index_select(0, t)], 1)
+            h = linear(rows, torch.cat([w_x.t(), table], 0).t(), None, self.backend)
         return self.mid[1:](h)
 
 

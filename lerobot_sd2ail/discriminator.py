@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from lerobot_sd2ail.cpu_linear import Linear
 from lerobot_sd2ail.diffusion import GaussianDiffusion
 
 
@@ -34,9 +35,9 @@ class MLPDiscriminator(nn.Module):
         layers: list[nn.Module] = []
         in_dim = obs_dim + action_dim
         for _ in range(num_layers):
-            layers += [nn.Linear(in_dim, hidden_dim), nn.Tanh()]
+            layers += [Linear(in_dim, hidden_dim), nn.Tanh()]
             in_dim = hidden_dim
-        layers.append(nn.Linear(in_dim, 1))
+        layers.append(Linear(in_dim, 1))
         self.net = nn.Sequential(*layers)
 
     def train_confidence(self, x: Tensor) -> Tensor:

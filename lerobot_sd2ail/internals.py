@@ -11,6 +11,7 @@ against the installed release and fails with a message naming the function to up
 - lerobot's dataset writer maps every saved episode through `embed_images`, a no-op without image features.
 - gymnasium's `TimeLimit` keeps its episode clock in `_elapsed_steps` (saved for an exact resume).
 - torch names the CPU's native bf16 support only in private `torch.cpu._is_*` probes.
+- oneDNN's float32 linear on strided CPU tensors is torch's private `torch.ops.mkldnn._linear_pointwise`.
 - lerobot-train writes the policy of a checkpoint to `checkpoints/<step>/pretrained_model/`.
 """
 
@@ -123,6 +124,20 @@ def cpu_has_native_bf16() -> bool:
     import torch
 
     return any(getattr(torch.cpu, probe, lambda: False)() for probe in CPU_BF16_PROBES)
+
+
+def has_onednn_linear() -> bool:
+    """Whether this torch build has oneDNN's linear op (`onednn_linear`)."""
+    import torch
+
+    return hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+def onednn_linear(x: Any, weight: Any, bias: Any) -> Any:
+    """x W^T + b through oneDNN (float32 CPU matrices, any strides; no autograd of its own)."""
+    import torch
+
+    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
 
 
 def is_training_checkpoint(directory: Path | str) -> bool:

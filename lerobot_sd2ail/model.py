@@ -19,6 +19,7 @@ from torch import Tensor
 
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
+from lerobot_sd2ail.cpu_linear import onednn_available, set_backend
 from lerobot_sd2ail.diffusion import native_bf16
 from lerobot_sd2ail.discriminator import make_discriminator
 from lerobot_sd2ail.errors import CheckpointError
@@ -99,6 +100,15 @@ class SD2AILModel(PreTrainedPolicy):
             )
             if config.discriminator_type == "diffusion":
                 self.discriminator.diffusion.inference_dtype = self._inference_dtype()
+        self._route_linear_layers()
+
+    def _route_linear_layers(self) -> None:
+        """Every network's float32 CPU linear layers through `cpu_float32_linear` (aten where oneDNN is missing)."""
+        backend = self.config.cpu_float32_linear
+        if backend == "onednn" and not onednn_available():
+            logger.warning("cpu_float32_linear=onednn: this torch build has no oneDNN linear; using aten")
+            backend = "aten"
+        set_backend(self, backend)
 
     def _inference_dtype(self) -> torch.dtype | None:
         """bfloat16 for the no-grad diffusion passes when asked, or on 'auto' where the device has native bf16."""

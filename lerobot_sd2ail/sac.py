@@ -10,13 +10,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_sd2ail.cpu_linear import Linear, ensemble_linear
+
 
 def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     for h in hidden:
-        layers += [nn.Linear(in_dim, h), nn.ReLU()]
+        layers += [Linear(in_dim, h), nn.ReLU()]
         in_dim = h
-    layers.append(nn.Linear(in_dim, out_dim))
+    layers.append(Linear(in_dim, out_dim))
     return nn.Sequential(*layers)
 
 
@@ -26,7 +28,7 @@ class TanhGaussianActor(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], log_std_min: float, log_std_max: float):
         super().__init__()
         self.trunk = mlp(obs_dim, hidden[:-1], hidden[-1])
-        self.head = nn.Linear(hidden[-1], 2 * action_dim)
+        self.head = Linear(hidden[-1], 2 * action_dim)
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
 
     def distribution(self, obs: Tensor) -> tuple[Tensor, Tensor]:
@@ -68,7 +70,9 @@ def tanh_gaussian_log_prob(u: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
 
 
 class EnsembleLinear(nn.Module):
-    """E independent Linear layers evaluated with one batched matmul."""
+    """E independent Linear layers evaluated with one batched matmul (one oneDNN linear each on that backend)."""
+
+    backend: str = "aten"  # cpu_linear.set_backend
 
     def __init__(self, ensemble: int, in_dim: int, out_dim: int):
         super().__init__()
@@ -78,7 +82,7 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: Tensor, detach_params: bool = False) -> Tensor:
         w, b = (self.weight.detach(), self.bias.detach()) if detach_params else (self.weight, self.bias)
-        return torch.baddbmm(b, x, w)
+        return ensemble_linear(x, w, b, self.backend)
 
 
 class TwinCritic(nn.Module):

@@ -19,6 +19,7 @@ REFUSED = [
     ({"discriminator_type": "cnn"}, "discriminator_type must be one of ('diffusion', 'mlp'), got 'cnn'"),
     ({"disc_inference_precision": "fp16"},
      "disc_inference_precision must be one of ('auto', 'bfloat16', 'float32'), got 'fp16'"),
+    ({"cpu_float32_linear": "mkl"}, "cpu_float32_linear must be one of ('aten', 'onednn'), got 'mkl'"),
     ({"synthesis_start": "zeros"}, "synthesis_start must be one of ('noise', 'experts'), got 'zeros'"),
     ({"fallen_tail_steps": 50}, "fallen_tail_steps must be >= 0 and needs ignore_terminations=true, got 50"),
     ({"fallen_tail_steps": -1, "ignore_terminations": True},

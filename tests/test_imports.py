@@ -70,7 +70,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 # sits below training; lerobot enters through the policy's hooks (forward, update, save, push), so the LeRobot policy
 # class on top connects the model to training and IO, which see it through `protocols.TrainedPolicy` only.
 LAYERS = {
-    "base": ["errors", "internals", "compilation", "process", "atomic_files"],
+    "base": ["errors", "internals", "compilation", "cpu_linear", "process", "atomic_files"],
     "algorithm": ["analysis", "diffusion", "discriminator", "pseudo_experts", "pedr", "sac", "replay"],
     "tasks and data": ["envs", "datasets", "dataset_writing"],
     "LeRobot config": ["configuration_sd2ail", "processor_sd2ail", "preflight"],

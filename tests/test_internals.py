@@ -111,6 +111,19 @@ def test_torchs_cpu_bf16_probes_exist():
     assert isinstance(internals.cpu_has_native_bf16(), bool)
 
 
+def test_torchs_onednn_linear_computes_x_w_transpose_plus_b_on_strided_tensors():
+    if not torch.backends.mkldnn.is_available():
+        return  # a build without oneDNN: the model warns and keeps torch's products; nothing to check
+    assert internals.has_onednn_linear(), moved("torch.ops.mkldnn has no _linear_pointwise", "torch",
+                                                torch.__version__, "onednn_linear")
+    g = torch.Generator().manual_seed(0)
+    x, w, b = torch.randn(64, 24, generator=g), torch.randn(24, 32, generator=g).t(), torch.randn(32, generator=g)
+    for bias in (b, None):
+        want = x.double() @ w.double().t() + (0 if bias is None else bias.double())
+        assert torch.allclose(internals.onednn_linear(x, w, bias).double(), want, atol=1e-4), moved(
+            "mkldnn._linear_pointwise no longer computes x W^T + b", "torch", torch.__version__, "onednn_linear")
+
+
 def test_lerobot_train_names_the_checkpoint_policy_folder_as_read(tmp_path: Path):
     from lerobot.utils import constants
 
@@ -130,6 +143,7 @@ def test_no_other_module_touches_these_internals():
 
     package = Path(internals.__file__).parent
     private = re.compile(r"_getframe|f_locals|f_back|\._elapsed_steps|torch\.cpu\._is|embed_images|_load_as_safetensor"
+                         r"|_linear_pointwise"
                          r"|[\"'/]pretrained_model[\"'/]")
     found = [f"{path.name}:{number}" for path in sorted(package.rglob("*.py")) if path.name != "internals.py"
              for number, line in enumerate(path.read_text().splitlines(), 1) if private.search(line)]
