@@ -25,7 +25,7 @@ TAU_CHUNK = 4096  # expert frames per all-T confidence pass when computing tau
 SWITCHES = ("use_pseudo_experts", "use_pedr", "discriminator_type", "reward_source", "behavior_cloning",
             "synthesis_start", "fallen_tail_steps", "bc_weight", "bc_loss", "entropy_backup", "temperature_lr",
             "critic_layer_norm", "obs_clip", "normalize_observations", "reward_form", "actor_ema_tau",
-            "eval_actor")
+            "eval_actor", "disc_updates_every")
 
 
 def read_summary(directory: Path) -> dict[str, Any]:
