@@ -65,7 +65,8 @@ def test_the_run_rng_leaves_the_global_stream_untouched_and_continues_its_own():
 def test_a_gpu_checkpoint_evaluates_on_the_cpu_and_resumes_on_the_gpu(hopper_demos, tmp_path):
     """Resumed on the GPU, a run holds the weights, buffers and counters of the uninterrupted one (floats to 1e-5);
     lerobot-eval of its checkpoint on the CPU scores what the policy loaded on the CPU earns in a plain gym env."""
-    from test_train import TINY, assert_eval_matches_plain_gym, assert_same_run_state, data_args, train
+    from test_resume import assert_same_run_state
+    from test_train import TINY, assert_eval_matches_plain_gym, data_args, train
 
     gpu = [a.replace("--policy.device=cpu", "--policy.device=cuda") for a in TINY]
     common = [*gpu, *data_args(hopper_demos), "--save_freq=60", "--eval_freq=0"]
