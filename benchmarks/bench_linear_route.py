@@ -2,8 +2,9 @@
 side by side in one process on one thread, for plain SAC, SD2AIL with eager passes and SD2AIL with compiled passes
 (Hopper-v5, configs/sd2ail_hopper.json settings).
 
-For each of the three, two policies with the same weights and seed, one per route, take turns: `--rounds` rounds of
-`--steps` updates each, so a slower or faster stretch of the machine falls on both. Reports the median ms per update
+For each of the three, two policies with the same weights, one per route, take turns: `--rounds` rounds of a fixed
+number of updates each (100 for plain SAC, 10 for SD2AIL), the route that goes first alternating between rounds, so
+a slower or faster stretch of the machine falls on both. Reports the median ms per update
 of each route and the median of the per-round ratios. Prints a table and writes a JSON naming the machine and the
 command. Run it on a quiet machine.
 
@@ -43,8 +44,9 @@ def paired(root: Path, overrides: dict, steps: int, rounds: int) -> dict:
             one_step(policy, optimizer)
         policies[route] = (policy, optimizer)
     ms: dict[str, list[float]] = {route: [] for route in policies}
-    for _ in range(rounds):
-        for route, (policy, optimizer) in policies.items():
+    for index in range(rounds):
+        for route in (("aten", "onednn") if index % 2 == 0 else ("onednn", "aten")):
+            policy, optimizer = policies[route]
             start = time.perf_counter()
             for _ in range(steps):
                 one_step(policy, optimizer)

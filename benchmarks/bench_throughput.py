@@ -10,8 +10,9 @@
 
 `--cpu-float32-linear onednn` runs every lerobot-train run and in-process policy with
 `--policy.cpu_float32_linear=onednn` (float32 linear layers through oneDNN); the float32 part of the floor then
-counts at oneDNN's float32 linear rate, measured in the same run (the FLOPs are counted on the default route, where
-FlopCounterMode sees each product).
+counts at oneDNN's float32 linear rate at 2560 x 256 x 256, measured in the same run (an approximation: the products
+below `cpu_linear.MIN_MACS` stay on MKL and the backward shapes differ; the FLOPs are counted on the default route,
+where FlopCounterMode sees each product).
 
 Prints a table and writes a JSON naming the machine and the command.
 
@@ -40,6 +41,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from lerobot_sd2ail.bench import machine
+from lerobot_sd2ail.cpu_linear import linear as route_linear
+from lerobot_sd2ail.cpu_linear import onednn_available
 
 REPO = Path(__file__).resolve().parent.parent
 VARIANTS = {
@@ -145,8 +148,6 @@ def gemm_gflops(threads: int, dtype: torch.dtype = torch.float32, shape: tuple[i
 def onednn_linear_gflops(shape: tuple[int, int, int] = (2560, 256, 256), seconds: float = 2.0) -> float | None:
     """One thread's float32 rate of the oneDNN route (`lerobot_sd2ail.cpu_linear`) at the same shape, x W^T with W
     (out, in) as nn.Linear holds it; None where this torch has no oneDNN linear."""
-    from lerobot_sd2ail.cpu_linear import linear, onednn_available
-
     if not onednn_available():
         return None
     previous = torch.get_num_threads()
@@ -154,10 +155,10 @@ def onednn_linear_gflops(shape: tuple[int, int, int] = (2560, 256, 256), seconds
     m, k, n = shape
     x, w = torch.randn(m, k), torch.randn(n, k)
     for _ in range(5):
-        linear(x, w, None, "onednn")
+        route_linear(x, w, None, "onednn")
     calls, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        linear(x, w, None, "onednn")
+        route_linear(x, w, None, "onednn")
         calls += 1
     torch.set_num_threads(previous)
     return 2 * m * k * n * calls / (time.perf_counter() - start) / 1e9
@@ -278,6 +279,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     root = args.dataset_root.resolve()
+    if args.cpu_float32_linear == "onednn" and (args.device != "cpu" or not onednn_available()):
+        sys.exit("--cpu-float32-linear onednn: " + ("CPU runs only" if args.device != "cpu" else
+                                                    "this torch build has no oneDNN linear"))
     if args.device != "cpu":
         return gpu_main(args, root)
     linear = args.cpu_float32_linear

@@ -225,8 +225,8 @@ class SD2AILConfig(PreTrainedConfig):
     # back to eager passes where torch.compile does not work; float results differ from eager in the last bits
     compile_model: bool | None = None
     # float32 linear layers on the CPU (forward and backward, every network): "aten" = torch's default BLAS (MKL on
-    # x86); "onednn" = oneDNN's kernels, about 2x MKL's rate where MKL takes its AVX2 path on a CPU with AVX-512
-    # (AMD EPYC); the same products, float results differ in the last bits (lerobot_sd2ail/cpu_linear.py)
+    # x86); "onednn" = oneDNN's kernels, faster where MKL takes its AVX2 path on a CPU with AVX-512 (AMD EPYC); the
+    # same products, float results differ in the last bits (lerobot_sd2ail/cpu_linear.py, README's Performance)
     cpu_float32_linear: str = "aten"
 
     # --- logging ---

@@ -1,17 +1,19 @@
 """Float32 linear layers on the CPU through oneDNN instead of torch's default BLAS (`cpu_float32_linear=onednn`).
 
-torch runs float32 matmuls on the CPU through MKL, which takes its AVX2 path on CPUs it does not recognise (AMD EPYC
-with AVX-512 among them); oneDNN's float32 linear uses the CPU's widest kernels (about 2x MKL's rate on such a CPU,
-`benchmarks/bench_gemm.py`). `linear(x, W, b, backend)` computes x W^T + b either way. The oneDNN route covers the
-forward pass and both gradients of the backward pass (dx = g W, dW = (x^T g)^T, each again a oneDNN linear), so
-second derivatives (the gradient penalty) go through it too. It steps aside, to `torch.nn.functional.linear`, outside
-float32 CPU matrices (autocast regions, other dtypes and devices) and for products of fewer than `MIN_MACS`
-multiply-adds, where a oneDNN call's fixed cost outweighs its faster kernel. Float results differ from MKL's in the
-last bits (another summation order).
+torch runs float32 matmuls on x86 CPUs through MKL, which takes its AVX2 path on CPUs it does not recognise (AMD EPYC
+with AVX-512 among them); oneDNN's float32 linear uses the CPU's widest kernels (1.9-2.0x MKL's rate on a 2-vCPU AMD
+EPYC with AVX-512, 2026-12-25: `benchmarks/results/throughput/gemm_epyc_avx512_bf16.json`).
 
-Eager passes use a `torch.autograd.Function` (a few microseconds a call). Inside torch.compile the route is an opaque
-custom op, `lerobot_sd2ail::onednn_linear` (registered by `set_backend`): TorchInductor's own lowering of oneDNN's
-linear expects a prepacked weight.
+`linear(x, W, b, backend)` computes x W^T + b either way. The oneDNN route covers the forward pass and both gradients
+of the backward pass (dx = g W, dW = (x^T g)^T, each again a oneDNN linear), so second derivatives (the gradient
+penalty) go through it too. It steps aside, to `torch.nn.functional.linear`, outside float32 CPU matrices (autocast
+regions, other dtypes and devices) and for products of fewer than `MIN_MACS` multiply-adds (one observation to act
+on, a one-unit head), where a oneDNN call's fixed cost is of the order of the product itself. Float results differ
+from MKL's in the last bits (another summation order).
+
+Eager passes use a `torch.autograd.Function`. Inside torch.compile the route is an opaque custom op,
+`lerobot_sd2ail::onednn_linear` (registered by `set_backend`): TorchInductor's own lowering of oneDNN's linear expects
+a prepacked weight. Modules take the route through their `linear_backend` attribute, which `set_backend` sets.
 """
 
 from __future__ import annotations
@@ -26,18 +28,18 @@ from torch import Tensor, nn
 from lerobot_sd2ail import internals
 
 LINEAR_BACKENDS = ("aten", "onednn")
-MIN_MACS = 2**19  # rows x in x out below this (one observation to act on, a one-unit head): torch's BLAS
+MIN_MACS = 2**19  # rows x in x out below this: torch's BLAS
 
 
 def onednn_available() -> bool:
-    """Whether this torch build can run the oneDNN route (x86 builds with oneDNN)."""
+    """Whether this torch build can run the oneDNN route (a build with oneDNN and its linear op)."""
     return torch.backends.mkldnn.is_available() and internals.has_onednn_linear()
 
 
 def _grads(op: Callable[[Tensor, Tensor, Tensor | None], Tensor], needs: tuple[bool, ...], x: Tensor, weight: Tensor,
            has_bias: bool, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
-    """(dL/dx, dL/dW, dL/db) of y = x W^T + b: g W, (x^T g)^T, sum of g over rows; each product through `op`
-    (x^T g rather than g^T x: oneDNN is up to 2x faster with the narrow x as its rows)."""
+    """(dL/dx, dL/dW, dL/db) of y = x W^T + b: g W, (x^T g)^T, sum of g over rows; each product through `op` (x^T g
+    rather than g^T x: with a narrow x, e.g. the first layer's 24 inputs, oneDNN runs it faster that way round)."""
     grad_x = op(grad, weight.t(), None) if needs[0] else None
     grad_w = op(x.t(), grad.t(), None).t() if needs[1] else None
     grad_b = grad.sum(0) if has_bias and needs[2] else None
@@ -64,7 +66,8 @@ def _register_compiled_op() -> None:
     """The custom op torch.compile sees (`torch.ops.lerobot_sd2ail.onednn_linear`): opaque to TorchInductor, with the
     same backward."""
 
-    @torch.library.custom_op("lerobot_sd2ail::onednn_linear", mutates_args=())
+    @torch.library.custom_op("lerobot_sd2ail::onednn_linear", mutates_args=(),
+                             schema="(Tensor x, Tensor weight, Tensor? bias) -> Tensor")
     def onednn_linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         return internals.onednn_linear(x, weight, bias)
 
@@ -108,21 +111,21 @@ def ensemble_linear(x: Tensor, weight: Tensor, bias: Tensor, backend: str = "ate
 
 
 class Linear(nn.Linear):
-    """nn.Linear (same parameters and state dict) whose product goes through `linear` with its `backend`."""
+    """nn.Linear (same parameters and state dict) whose product goes through `linear` on its `linear_backend`."""
 
-    backend: str = "aten"
+    linear_backend: str = "aten"
 
     def forward(self, x: Tensor) -> Tensor:
-        return linear(x, self.weight, self.bias, self.backend)
+        return linear(x, self.weight, self.bias, self.linear_backend)
 
 
 def set_backend(module: nn.Module, backend: str) -> None:
-    """Route every layer of `module` that holds a `backend` attribute (this module's Linear and the models' own
-    matmuls) through `backend`."""
+    """Route every submodule of `module` that has a `linear_backend` attribute (this module's Linear, the critics'
+    EnsembleLinear, the noise predictor's first layer) through `backend`."""
     if backend not in LINEAR_BACKENDS:
         raise ValueError(f"cpu_float32_linear must be one of {LINEAR_BACKENDS}, got '{backend}'")
     if backend == "onednn":
         _register_compiled_op()
     for sub in module.modules():
-        if hasattr(sub, "backend"):
-            sub.backend = backend
+        if hasattr(sub, "linear_backend"):
+            sub.linear_backend = backend

@@ -72,7 +72,7 @@ class NoisePredictor(nn.Module):
     faster on CPU than with a gathered (rows, hidden) bias).
     """
 
-    backend: str = "aten"  # cpu_linear.set_backend: the first layer's products (the others are its Linear layers)
+    linear_backend: str = "aten"  # cpu_linear.set_backend: the first layer's products (the rest are Linear layers)
 
     def __init__(self, x_dim: int, steps: int, hidden_dim: int = 256, num_layers: int = 3, time_dim: int = 16):
         super().__init__()
@@ -103,10 +103,10 @@ class NoisePredictor(nn.Module):
         table = self.time_table() if table is None else table
         w_x = self.mid[0].weight[:, : self.x_dim]
         if isinstance(t, int):
-            h = linear(x_t, w_x, table[t], self.backend)
+            h = linear(x_t, w_x, table[t], self.linear_backend)
         else:
             rows = torch.cat([x_t, self.onehot.index_select(0, t)], 1)
-            h = linear(rows, torch.cat([w_x.t(), table], 0).t(), None, self.backend)
+            h = linear(rows, torch.cat([w_x.t(), table], 0).t(), None, self.linear_backend)
         return self.mid[1:](h)
 
 

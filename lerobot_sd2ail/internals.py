@@ -134,9 +134,11 @@ def has_onednn_linear() -> bool:
 
 
 def onednn_linear(x: Any, weight: Any, bias: Any) -> Any:
-    """x W^T + b through oneDNN (float32 CPU matrices, any strides; no autograd of its own)."""
+    """x W^T + b through oneDNN (float32 CPU matrices; x and W of any strides, b made contiguous: the op misreads a
+    strided bias; no autograd of its own)."""
     import torch
 
+    bias = None if bias is None else bias.contiguous()
     return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
 
 

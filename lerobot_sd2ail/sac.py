@@ -72,7 +72,7 @@ def tanh_gaussian_log_prob(u: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
 class EnsembleLinear(nn.Module):
     """E independent Linear layers evaluated with one batched matmul (one oneDNN linear each on that backend)."""
 
-    backend: str = "aten"  # cpu_linear.set_backend
+    linear_backend: str = "aten"  # cpu_linear.set_backend
 
     def __init__(self, ensemble: int, in_dim: int, out_dim: int):
         super().__init__()
@@ -82,7 +82,7 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: Tensor, detach_params: bool = False) -> Tensor:
         w, b = (self.weight.detach(), self.bias.detach()) if detach_params else (self.weight, self.bias)
-        return ensemble_linear(x, w, b, self.backend)
+        return ensemble_linear(x, w, b, self.linear_backend)
 
 
 class TwinCritic(nn.Module):

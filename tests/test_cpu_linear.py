@@ -8,7 +8,18 @@ import torch.nn.functional as F
 from lerobot_sd2ail.compilation import compiler_works
 from lerobot_sd2ail.cpu_linear import MIN_MACS, ensemble_linear, linear, onednn_available, set_backend
 
-pytestmark = pytest.mark.skipif(not onednn_available(), reason="this torch build has no oneDNN linear")
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="this torch build has no oneDNN linear")
+
+
+@pytest.fixture
+def onednn_calls(monkeypatch) -> list:
+    """Every oneDNN product taken from here on (a test of the route fails if it never ran)."""
+    from lerobot_sd2ail import internals
+
+    calls: list = []
+    onednn_linear = internals.onednn_linear
+    monkeypatch.setattr(internals, "onednn_linear", lambda *args: calls.append(args) or onednn_linear(*args))
+    return calls
 
 
 def _inputs(rows: int, n_in: int, n_out: int, weight_view: str, bias: bool, seed: int = 0):
@@ -28,9 +39,10 @@ def _float32_leaves(*tensors):
     return [None if t is None else t.float().detach().requires_grad_() for t in tensors]
 
 
+@needs_onednn
 @pytest.mark.parametrize("weight_view", ["contiguous", "transposed", "column slice"])
 @pytest.mark.parametrize("bias", [True, False])
-def test_onednn_linear_and_its_gradients_match_float64(weight_view, bias):
+def test_onednn_linear_and_its_gradients_match_float64(weight_view, bias, onednn_calls):
     """y = x W^T + b and dL/dx, dL/dW, dL/db of L = sum(y * c), against the same products in float64."""
     x64, w64, b64 = _inputs(300, 24, 256, weight_view, bias)
     c = torch.randn(300, 256, generator=torch.Generator().manual_seed(1))
@@ -43,9 +55,19 @@ def test_onednn_linear_and_its_gradients_match_float64(weight_view, bias):
     assert y.dtype == torch.float32 and torch.allclose(y.double(), y64, rtol=1e-5, atol=1e-4)
     for got, want in zip(grads, grads64, strict=True):
         assert torch.allclose(got.double(), want, rtol=1e-5, atol=1e-3), (got - want).abs().max()
+    assert len(onednn_calls) == 3  # y, dL/dx, dL/dW
 
 
-def test_second_derivatives_go_through_the_onednn_route_as_through_torch():
+@needs_onednn
+def test_a_strided_bias_is_read_as_its_values(onednn_calls):
+    x, w, _ = _float32_leaves(*_inputs(256, 32, 64, "contiguous", False))
+    bias = torch.randn(64, 2)[:, 0]  # every other float of a wider tensor
+    assert torch.allclose(linear(x, w, bias, "onednn"), F.linear(x, w, bias), rtol=1e-5, atol=1e-5)
+    assert len(onednn_calls) == 1
+
+
+@needs_onednn
+def test_second_derivatives_go_through_the_onednn_route_as_through_torch(onednn_calls):
     """A gradient-penalty-like loss, ||dD/dx||^2 with D a two-layer tanh net, differentiated again by the weights."""
     x, w1, b1 = _float32_leaves(*_inputs(256, 32, 64, "contiguous", True))
     w2 = torch.randn(64, 64, generator=torch.Generator().manual_seed(2)).requires_grad_()
@@ -55,17 +77,16 @@ def test_second_derivatives_go_through_the_onednn_route_as_through_torch():
         (dx,) = torch.autograd.grad(d, x, create_graph=True)
         return torch.autograd.grad(dx.pow(2).sum(), [w1, b1, w2])
 
-    for got, want in zip(penalty_grads("onednn"), penalty_grads("aten"), strict=True):
+    onednn = penalty_grads("onednn")
+    assert len(onednn_calls) >= 8  # 2 forward products, their 3 backward ones, and those again for the second pass
+    for got, want in zip(onednn, penalty_grads("aten"), strict=True):
         assert (got - want).abs().max() <= 1e-5 * want.abs().max()
 
 
-def test_the_route_steps_aside_for_small_products_autocast_and_other_dtypes(monkeypatch):
+@needs_onednn
+def test_the_route_steps_aside_for_small_products_autocast_and_other_dtypes(onednn_calls):
     """Bitwise torch's own result, and no oneDNN call, wherever the call would not pay or does not apply."""
-    from lerobot_sd2ail import internals
-
-    calls = []
-    onednn_linear = internals.onednn_linear
-    monkeypatch.setattr(internals, "onednn_linear", lambda *args: calls.append(args) or onednn_linear(*args))
+    calls = onednn_calls
     small = _float32_leaves(*_inputs(1, 11, 256, "contiguous", True))  # one observation: 2816 multiply-adds
     assert small[0].shape[0] * 11 * 256 < MIN_MACS
     assert torch.equal(linear(*small, "onednn"), F.linear(*small))
@@ -79,16 +100,28 @@ def test_the_route_steps_aside_for_small_products_autocast_and_other_dtypes(monk
     assert torch.allclose(linear(x, w, b, "onednn"), F.linear(x, w, b), rtol=1e-5, atol=1e-5) and len(calls) == 1
 
 
-def test_ensemble_linear_matches_the_batched_matmul():
+@needs_onednn
+def test_ensemble_linear_and_its_gradients_match_the_batched_matmul(onednn_calls):
     g = torch.Generator().manual_seed(3)
-    x = torch.randn(256, 14, generator=g).expand(2, -1, -1)  # the critics' shared (s, a) rows
-    w, b = torch.randn(2, 14, 256, generator=g), torch.randn(2, 1, 256, generator=g)
-    assert torch.equal(ensemble_linear(x, w, b, "aten"), torch.baddbmm(b, x, w))
-    assert torch.allclose(ensemble_linear(x, w, b, "onednn"), torch.baddbmm(b, x, w), rtol=1e-5, atol=1e-5)
+    rows = torch.randn(256, 14, generator=g).requires_grad_()
+    w = torch.randn(2, 14, 256, generator=g).requires_grad_()
+    b = torch.randn(2, 1, 256, generator=g).requires_grad_()
+    c = torch.randn(2, 256, 256, generator=g)
+
+    def value_and_grads(backend: str):
+        y = ensemble_linear(rows.expand(2, -1, -1), w, b, backend)  # the critics' shared (s, a) rows
+        return y, *torch.autograd.grad((y * c).sum(), [rows, w, b])
+
+    aten = value_and_grads("aten")
+    assert torch.equal(aten[0], torch.baddbmm(b, rows.expand(2, -1, -1), w))
+    for got, want in zip(value_and_grads("onednn"), aten, strict=True):
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-4), (got - want).abs().max()
+    assert len(onednn_calls) == 6  # per member: y, dx, dW
 
 
+@needs_onednn
 @pytest.mark.skipif(not compiler_works("cpu"), reason="torch.compile does not work here")
-def test_the_compiled_op_matches_the_eager_route():
+def test_the_compiled_op_matches_the_eager_route(onednn_calls):
     """Inside torch.compile the route is a custom op with the same forward and backward."""
     from lerobot_sd2ail.cpu_linear import Linear
 
@@ -100,29 +133,41 @@ def test_the_compiled_op_matches_the_eager_route():
         return torch.tanh(layer(v)).pow(2).sum()
 
     eager = torch.autograd.grad(loss(x), [x, layer.weight, layer.bias])
+    onednn_calls.clear()
     compiled_loss = torch.compile(loss, dynamic=False)(x)
     compiled = torch.autograd.grad(compiled_loss, [x, layer.weight, layer.bias])
+    assert len(onednn_calls) >= 3  # the compiled forward and backward call the op (tracing may add calls)
     assert torch.allclose(compiled_loss, loss(x), rtol=1e-5)
     for got, want in zip(compiled, eager, strict=True):
         assert torch.allclose(got, want, rtol=1e-4, atol=1e-4)
 
 
-def test_the_aten_route_computes_the_noise_predictor_with_torchs_products_bit_for_bit():
-    """eps_phi on the default route is exactly the time-table formula written with addmm / mm / nn.Linear."""
+@pytest.mark.parametrize("autocast", [False, True])
+def test_the_aten_route_computes_the_noise_predictor_with_torchs_products_bit_for_bit(autocast):
+    """eps_phi on the default route is exactly the time-table formula written with addmm / mm / nn.Linear, in
+    float32 with its gradients and under bfloat16 autocast (the no-grad passes)."""
     from lerobot_sd2ail.diffusion import NoisePredictor
 
     torch.manual_seed(0)
     net = NoisePredictor(14, 10, hidden_dim=64)
     x, t = torch.randn(200, 14), torch.randint(0, 10, (200,))
-    first = net.mid[0]
-    temb = net.time_mlp(torch.arange(10))
-    table = torch.addmm(first.bias, temb, first.weight[:, 14:].t())
-    w_x = first.weight[:, :14].t()
-    by_row = torch.cat([x, torch.eye(10)[t]], 1) @ torch.cat([w_x, table], 0)
-    by_step = torch.addmm(table[3], x, w_x)
     mid = torch.nn.Sequential(*net.mid[1:])
-    with torch.no_grad():
-        assert torch.equal(net(x, t), mid(by_row)) and torch.equal(net(x, 3), mid(by_step))
+
+    def by_formula() -> tuple[torch.Tensor, torch.Tensor]:
+        first = net.mid[0]
+        table = torch.addmm(first.bias, net.time_mlp(torch.arange(10)), first.weight[:, 14:].t())
+        w_x = first.weight[:, :14].t()
+        return (mid(torch.cat([x, torch.eye(10)[t]], 1) @ torch.cat([w_x, table], 0)),
+                mid(torch.addmm(table[3], x, w_x)))
+
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        ours, formula = (net(x, t), net(x, 3)), by_formula()
+    for a, b in zip(ours, formula, strict=True):
+        assert torch.equal(a, b)
+        if not autocast:
+            grads = [torch.autograd.grad(v.pow(2).sum(), list(net.parameters()), allow_unused=True, retain_graph=True)
+                     for v in (a, b)]
+            assert all(g is h or torch.equal(g, h) for g, h in zip(*grads, strict=True))
 
 
 def _policy(hopper_demos, **overrides):
@@ -138,15 +183,18 @@ def _policy(hopper_demos, **overrides):
     return make_policy(config, ds_meta=LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos))
 
 
+@needs_onednn
 def test_the_policy_routes_every_network_as_configured(hopper_demos):
     def backends(**overrides) -> set[str]:
-        return {m.backend for m in _policy(hopper_demos, **overrides).modules() if hasattr(m, "backend")}
+        policy = _policy(hopper_demos, **overrides)
+        return {m.linear_backend for m in policy.modules() if hasattr(m, "linear_backend")}
 
     assert backends(cpu_float32_linear="onednn") == {"onednn"}
     assert backends() == {"aten"}
 
 
-def test_a_seeded_run_learns_the_same_on_either_route(hopper_demos):
+@needs_onednn
+def test_a_seeded_run_learns_the_same_on_either_route(hopper_demos, onednn_calls):
     """20 updates of the paper's network sizes from one seed: every logged loss and confidence agrees to 1e-5 (the
     routes differ in the last bits of each product, not in what is computed)."""
     from types import SimpleNamespace
@@ -167,6 +215,7 @@ def test_a_seeded_run_learns_the_same_on_either_route(hopper_demos):
             optimizer.step()
             policy.update()
             logs[backend].append({k: float(v) for k, v in metrics.items() if k.startswith(("loss", "d_"))})
+    assert onednn_calls  # the onednn run took the route
     updated = [(a, o) for a, o in zip(logs["aten"], logs["onednn"], strict=True) if "loss_critic" in a]
     assert len(updated) >= 20
     for aten, onednn in updated:
@@ -176,8 +225,9 @@ def test_a_seeded_run_learns_the_same_on_either_route(hopper_demos):
 
 
 @pytest.mark.slow
+@needs_onednn
 @pytest.mark.skipif(not compiler_works("cpu"), reason="torch.compile does not work here")
-def test_compiled_passes_on_the_onednn_route_compute_what_the_eager_default_passes_do():
+def test_compiled_passes_on_the_onednn_route_compute_what_the_eager_default_passes_do(onednn_calls):
     """All-T confidence, reverse samples, training confidence and its gradients at routed sizes (256 hidden units)."""
     from test_device import passes
 
@@ -189,10 +239,14 @@ def test_compiled_passes_on_the_onednn_route_compute_what_the_eager_default_pass
     eager = passes(diffusion, x)
     set_backend(diffusion, "onednn")
     assert diffusion.compile_passes()
-    for e, c in zip(eager, passes(diffusion, x), strict=True):
+    compiled = passes(diffusion, x)
+    assert onednn_calls  # the float32 training pass took the route (the bfloat16 ones are aten's where bf16 is native)
+    for e, c in zip(eager, compiled, strict=True):
         torch.testing.assert_close(c, e, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
+@needs_onednn
 def test_lerobot_train_runs_on_the_onednn_route_and_its_checkpoint_keeps_it(hopper_demos, tmp_path):
     from test_train import TINY, data_args, train
 
@@ -203,4 +257,4 @@ def test_lerobot_train_runs_on_the_onednn_route_and_its_checkpoint_keeps_it(hopp
            f"--output_dir={tmp_path / 'run'}"])
     policy = SD2AILPolicy.from_pretrained(tmp_path / "run/checkpoints/last/pretrained_model")
     assert policy.config.cpu_float32_linear == "onednn"
-    assert {m.backend for m in policy.modules() if hasattr(m, "backend")} == {"onednn"}
+    assert {m.linear_backend for m in policy.modules() if hasattr(m, "linear_backend")} == {"onednn"}

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import lerobot
+import pytest
 import torch
 
 from lerobot_sd2ail import internals
@@ -113,7 +114,7 @@ def test_torchs_cpu_bf16_probes_exist():
 
 def test_torchs_onednn_linear_computes_x_w_transpose_plus_b_on_strided_tensors():
     if not torch.backends.mkldnn.is_available():
-        return  # a build without oneDNN: the model warns and keeps torch's products; nothing to check
+        pytest.skip("a build without oneDNN: the model warns and keeps torch's products")
     assert internals.has_onednn_linear(), moved("torch.ops.mkldnn has no _linear_pointwise", "torch",
                                                 torch.__version__, "onednn_linear")
     g = torch.Generator().manual_seed(0)
