@@ -84,6 +84,9 @@ def test_the_discriminator_and_synthesis_run_every_disc_updates_every_updates(ho
             done.append(("loss_discriminator" in metrics, moved, policy.online_run.tau_conf != tau))
     assert done == [(k % 3 == 0,) * 3 for k in range(9)]  # D loss, D weights, synthesis (tau from its real batch)
     assert all("loss_critic" in m for m in [trainer.step()])  # SAC updates every time
+    from lerobot_sd2ail.checkpoint_extras import checkpoint_summary
+
+    assert checkpoint_summary(policy)["switches"]["disc_updates_every"] == 3  # the model card lists the deviation
 
 
 def test_each_update_collects_env_steps_per_update_env_steps(hopper_demos):
