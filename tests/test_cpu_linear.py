@@ -171,16 +171,13 @@ def test_the_aten_route_computes_the_noise_predictor_with_torchs_products_bit_fo
 
 
 def _policy(hopper_demos, **overrides):
-    from conftest import DEMO_REPO_ID
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_policy
+    """A policy at the paper's network sizes (so its products take the route), small batches otherwise."""
+    from test_policy import make
 
-    from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
-
-    settings = {"device": "cpu", "warmup_steps": 20, "expert_batch_size": 32, "num_generated_per_update": 64,
-                "replay_capacity": 1000, "pseudo_to_real_ratio": 2}
-    config = SD2AILConfig(**{**settings, **overrides})
-    return make_policy(config, ds_meta=LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos))
+    paper_sizes = {"agent_batch_size": 256, "disc_hidden_dim": 256, "actor_hidden_dims": [256, 256],
+                   "critic_hidden_dims": [256, 256], "expert_batch_size": 32, "num_generated_per_update": 64,
+                   "pseudo_to_real_ratio": 2}
+    return make(hopper_demos, **{**paper_sizes, **overrides})
 
 
 @needs_onednn
@@ -199,6 +196,8 @@ def test_a_seeded_run_learns_the_same_on_either_route(hopper_demos, onednn_calls
     routes differ in the last bits of each product, not in what is computed)."""
     from types import SimpleNamespace
 
+    from test_run_options import Trainer
+
     from lerobot_sd2ail.context import TrainContext
 
     logs = {}
@@ -206,15 +205,9 @@ def test_a_seeded_run_learns_the_same_on_either_route(hopper_demos, onednn_calls
         torch.manual_seed(0)
         policy = _policy(hopper_demos, cpu_float32_linear=backend)
         policy.train_context = TrainContext(40, 0, None, None, None, {}, None, 1, 0, SimpleNamespace())  # seed 0
-        optimizer = torch.optim.Adam(policy.get_optim_params())
-        logs[backend] = []
-        for _ in range(40):
-            loss, metrics = policy.forward({})
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            policy.update()
-            logs[backend].append({k: float(v) for k, v in metrics.items() if k.startswith(("loss", "d_"))})
+        trainer = Trainer(policy)
+        logs[backend] = [{k: float(v) for k, v in trainer.step().items() if k.startswith(("loss", "d_"))}
+                         for _ in range(40)]
     assert onednn_calls  # the onednn run took the route
     updated = [(a, o) for a, o in zip(logs["aten"], logs["onednn"], strict=True) if "loss_critic" in a]
     assert len(updated) >= 20
