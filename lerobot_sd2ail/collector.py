@@ -24,11 +24,12 @@ class Collector:
 
     def __init__(
         self, task: str, task_kwargs: dict, seed: int | None, ignore_terminations: bool,
-        fallen_tail_steps: int | None = None,
+        fallen_tail_steps: int | None = None, time_limit: int | None = None,
     ):
         """`fallen_tail_steps` (with `ignore_terminations`): end an episode that many steps after its first
-        termination, as a truncation (bootstrapped), instead of running it to the time limit."""
-        self.env = make_task_env(task, task_kwargs)
+        termination, as a truncation (bootstrapped), instead of running it to the time limit. `time_limit`: the
+        episodes' length in env steps (None: the task's own TimeLimit)."""
+        self.env = make_task_env(task, task_kwargs, **({} if time_limit is None else {"max_episode_steps": time_limit}))
         self._close = weakref.finalize(self, self.env.close)  # lerobot-train has no end-of-training hook
         self.ignore_terminations = ignore_terminations
         self.fallen_tail_steps = fallen_tail_steps

@@ -31,11 +31,11 @@ EVAL_ACTORS = ("ema", "online")  # which actor acts in evaluation when actor_ema
 REWARD_FORMS = ("softplus", "logit")  # r = -log(1 - D) (paper); r = log D - log(1 - D) (AIRL's form)
 COMPILE_MIN_STEPS = 20_000  # compile_model=None compiles runs of at least this many lerobot-train --steps
 
-# every numeric option and its range; None: the option may be unset
+# every numeric option and its range; None: the option may be unset (replay_capacity: updates start at 2 rows)
 MIN_INTS = {
     "diffusion_steps": 1, "disc_hidden_dim": 1, "disc_num_layers": 1, "time_embed_dim": 2,
     "num_generated_per_update": 1, "pseudo_buffer_capacity": 1, "pseudo_to_real_ratio": 1, "expert_batch_size": 1,
-    "agent_batch_size": 1, "replay_capacity": 1, "warmup_steps": 0, "env_steps_per_update": 1,
+    "agent_batch_size": 1, "replay_capacity": 2, "warmup_steps": 0, "env_steps_per_update": 1,
     "disc_updates_every": 1, "log_freq": 0, "eta_anneal_steps": 1, "torch_threads": 1,
     "bc_anneal_steps": 1,
 }

@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 
 logger = logging.getLogger(__name__)
+FROM = "the command line, or the config.json of a --policy.path checkpoint"  # where a policy config's task came from
 
 
 @dataclass
@@ -34,11 +35,16 @@ class TrainContext:
     batch_size: int
     num_workers: int
     train_cfg: Any  # lerobot TrainPipelineConfig (used for the signal-time checkpoint)
+    episode_length: int | None = None  # --env.episode_length (mujoco): the time limit of every episode, trained too
 
     @property
     def resuming(self) -> bool:
         """In `lerobot-train --resume=true`: stats, buffers, pseudo-experts and env state come from the checkpoint."""
         return self.resume_dir is not None
+
+    def time_limit(self, task: str) -> int | None:
+        """--env.episode_length where the run trains on the task lerobot-train evaluates (None: the task's own)."""
+        return self.episode_length if self.env_type == "mujoco" and self.env_task == task else None
 
 
 def find_train_context() -> TrainContext | None:
@@ -62,6 +68,7 @@ def find_train_context() -> TrainContext | None:
         batch_size=cfg.batch_size,
         num_workers=cfg.num_workers,
         train_cfg=cfg,
+        episode_length=getattr(env, "episode_length", None) if env is not None and env.type == "mujoco" else None,
     )
 
 
@@ -75,7 +82,7 @@ def resolve_task(config: SD2AILConfig, context: TrainContext | None, meta: LeRob
     recorded = read_sd2ail_metadata(meta.root)
     data_task, data_kwargs = dataset_task(Path(meta.root), recorded), dict((recorded or {}).get("task_kwargs") or {})
     if config.env_task and env_task and config.env_task != env_task:
-        raise ConfigError(f"--policy.env_task={config.env_task} contradicts --env.task={env_task}")
+        raise ConfigError(f"--policy.env_task={config.env_task} ({FROM}) contradicts --env.task={env_task}")
     task = config.env_task or env_task or data_task
     if task is None:
         raise ConfigError(
@@ -83,8 +90,9 @@ def resolve_task(config: SD2AILConfig, context: TrainContext | None, meta: LeRob
             "--env.task=<Gymnasium id> (or --policy.env_task=<id>), or record it with `lerobot-sd2ail record`"
         )
     if config.env_task_kwargs and task == env_task and dict(config.env_task_kwargs) != env_kwargs:
-        raise ConfigError(f"--policy.env_task_kwargs={dict(config.env_task_kwargs)} contradicts --env.task_kwargs="
-                          f"{env_kwargs}, the env lerobot-train evaluates on: set --env.task_kwargs alone")
+        raise ConfigError(f"--policy.env_task_kwargs={dict(config.env_task_kwargs)} ({FROM}) contradicts "
+                          f"--env.task_kwargs={env_kwargs}, the env lerobot-train evaluates on: give both the same "
+                          "kwargs, or only --env.task_kwargs")
     kwargs = dict(config.env_task_kwargs or (env_kwargs if task == env_task else data_kwargs))
     spaces = task_spaces(task, kwargs)
     obs_dim, act_dim = spaces.obs_dim, spaces.act_dim
@@ -99,7 +107,8 @@ def resolve_task(config: SD2AILConfig, context: TrainContext | None, meta: LeRob
     if context.steps * config.env_steps_per_update <= config.warmup_steps:
         raise ConfigError(
             f"--steps={context.steps} gives {context.steps * config.env_steps_per_update} env steps, not more than "
-            f"the {config.warmup_steps} random warm-up steps: no update would happen (lower --policy.warmup_steps)"
+            f"the {config.warmup_steps} random warm-up steps: at most one update would happen (lower "
+            "--policy.warmup_steps)"
         )
     if context.batch_size > 1 or context.num_workers > 0:
         logger.warning(

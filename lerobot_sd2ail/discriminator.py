@@ -72,10 +72,14 @@ def discriminator_loss(
 
 
 def gradient_penalty(disc: nn.Module, x_expert: Tensor, x_agent: Tensor) -> Tensor:
-    """WGAN-GP style E[(||grad_x D(x_hat)|| - 1)^2] on random interpolates of expert and agent samples."""
+    """WGAN-GP style E[(||grad_x D(x_hat)|| - 1)^2] on random interpolates of expert and agent samples.
+
+    With fewer agent than expert rows, the expert rows are taken evenly spaced through the batch (it is laid out
+    trajectory by trajectory, so each trajectory keeps its share)."""
     n = min(x_expert.shape[0], x_agent.shape[0])
+    spread = torch.arange(n, device=x_expert.device) * x_expert.shape[0] // n
     mix = torch.rand(n, 1, device=x_expert.device)
-    x_hat = (mix * x_expert[:n] + (1.0 - mix) * x_agent[:n]).requires_grad_(True)
+    x_hat = (mix * x_expert[spread] + (1.0 - mix) * x_agent[:n]).requires_grad_(True)
     d = disc.train_confidence(x_hat)
     (grad,) = torch.autograd.grad(d.sum(), x_hat, create_graph=True)
     return (grad.norm(dim=-1) - 1.0).pow(2).mean()

@@ -82,12 +82,13 @@ class SD2AILModel(PreTrainedPolicy):
         obs_dim, action_dim = config.obs_dim, config.action_dim
         low = torch.tensor(config.action_low or [-1.0] * action_dim, dtype=torch.float32)
         high = torch.tensor(config.action_high or [1.0] * action_dim, dtype=torch.float32)
-        mean, std = torch.zeros(obs_dim), torch.ones(obs_dim)
+        mean, std = torch.zeros(obs_dim), torch.ones(obs_dim)  # the identity normaliser: obs_std_floor not applied
         if config.normalize_observations and dataset_stats is not None and OBS_STATE in dataset_stats:
             mean = torch.as_tensor(np.asarray(dataset_stats[OBS_STATE]["mean"]), dtype=torch.float32).reshape(obs_dim)
             std = torch.as_tensor(np.asarray(dataset_stats[OBS_STATE]["std"]), dtype=torch.float32).reshape(obs_dim)
+            std = std.clamp(min=config.obs_std_floor)
         self.register_buffer("obs_mean", mean)
-        self.register_buffer("obs_std", std.clamp(min=config.obs_std_floor))
+        self.register_buffer("obs_std", std)
         self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
         self.sac = SAC(obs_dim, action_dim, config)

@@ -75,8 +75,9 @@ class OnlineRun:
         seed = context.seed if context is not None else None
         collector = None
         if online:
+            time_limit = context.time_limit(cfg.env_task) if context is not None else None
             collector = Collector(cfg.env_task, cfg.env_task_kwargs, seed, cfg.ignore_terminations,
-                                  cfg.fallen_tail_steps)
+                                  cfg.fallen_tail_steps, time_limit)
         rng = RunRNG.seeded(seed if seed is not None else 0, device)
         run = cls(experts, replay, pseudo, collector, None, rng, tau_conf=cfg.tau_init)
         logger.info("sd2ail: %d expert trajectories (%d frames) of %s; variant: %s", len(trajectories),

@@ -163,7 +163,8 @@ class PrioritizedBuffer:
 
 
 class ExpertReplay:
-    """One PEDR buffer per real expert trajectory; a batch of k takes k / n_traj samples from each."""
+    """One PEDR buffer per real expert trajectory; a batch of k takes k // n_traj samples from each, and one more
+    from each of k mod n_traj trajectories drawn afresh per batch (every trajectory is sampled, even for k < n_traj)."""
 
     def __init__(self, trajectories: list[Tensor], zeta: float, priority_eps: float, prioritized: bool):
         """One buffer per trajectory, on the device its rows are on."""
@@ -177,10 +178,12 @@ class ExpertReplay:
 
     def sample(self, batch_size: int, eta: float) -> tuple[list[Tensor], Tensor, Tensor]:
         """(per-buffer indices, samples, weights) with the batch split as evenly as possible over trajectories."""
-        n = len(self.buffers)
-        sizes = [batch_size // n + (1 if i < batch_size % n else 0) for i in range(n)]
+        n, device = len(self.buffers), self.buffers[0].data.device
+        sizes = [batch_size // n] * n
+        if batch_size % n:  # no draw where n divides the batch (one trajectory, the reference's sizes)
+            for i in torch.randperm(n, device=device)[: batch_size % n].tolist():
+                sizes[i] += 1
         parts = [buf.sample(size, eta) if size else None for buf, size in zip(self.buffers, sizes, strict=True)]
-        device = self.buffers[0].data.device
         idx = [p[0] if p else torch.zeros(0, dtype=torch.long, device=device) for p in parts]
         x = torch.cat([p[1] for p in parts if p])
         w = torch.cat([p[2] for p in parts if p])
@@ -205,4 +208,9 @@ class ExpertReplay:
         if f"expert{len(self.buffers) - 1}.count" not in scalars or f"expert{len(self.buffers)}.count" in scalars:
             raise ValueError("the saved expert buffers do not match the selected expert trajectories")
         for k, buf in enumerate(self.buffers):
+            saved, selected = tensors[f"expert{k}.data"], buf.data[: buf.count]
+            if saved.shape != selected.shape or not torch.allclose(saved.to(selected), selected, atol=1e-5):
+                raise ValueError(f"the saved expert buffer 'expert{k}' ({tuple(saved.shape)}) holds other frames than "
+                                 f"the selected expert trajectory {k} ({tuple(selected.shape)}): resume with the "
+                                 "checkpoint's --dataset.episodes / --policy.expert_episodes")
             buf.load_state_dict(f"expert{k}", tensors, scalars)

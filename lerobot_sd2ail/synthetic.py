@@ -129,7 +129,7 @@ def sample_checkpoint(
             bar.update(keep.numel())
             bar.set_postfix(candidates=candidates, admitted=f"{passed / candidates:.1%}", refresh=False)
     confidence = torch.cat(confidences)
-    data = from_model_space(policy, torch.cat(rows), confidence, torch.full_like(confidence, step))
+    data = from_model_space(policy, torch.cat(rows), confidence, torch.full(confidence.shape, step, dtype=torch.int64))
     return data, candidates, passed
 
 

@@ -268,15 +268,19 @@ TRAIN_CASES = {
                                                      "Ant-v5)"),
     "env of other dims": (demos("--env.task=Walker2d-v5"),
                           f"dataset '{DEMO_REPO_ID}' has observation.state dim 11 but Walker2d-v5 expects dim 17"),
+    "task contradicts": (demos("--policy.env_task=Walker2d-v5"),
+                         "--policy.env_task=Walker2d-v5 (the command line, or the config.json of a --policy.path "
+                         "checkpoint) contradicts --env.task=Hopper-v5"),
     "task kwargs contradict": (demos('--policy.env_task_kwargs={"terminate_when_unhealthy": false}'),
-                               "--policy.env_task_kwargs={{'terminate_when_unhealthy': False}} contradicts "
-                               "--env.task_kwargs={{}}, the env lerobot-train evaluates on: set --env.task_kwargs "
-                               "alone"),
+                               "--policy.env_task_kwargs={{'terminate_when_unhealthy': False}} (the command line, "
+                               "or the config.json of a --policy.path checkpoint) contradicts --env.task_kwargs={{}}, "
+                               "the env lerobot-train evaluates on: give both the same kwargs, or only "
+                               "--env.task_kwargs"),
     "push while offline": (demos("--policy.repo_id=user/sd2ail-hopper", "--policy.push_to_hub=true"),
                            "--policy.repo_id=user/sd2ail-hopper pushes the model at the end of training: "
                            "HF_HUB_OFFLINE is set, so nothing can be pushed"),
     "no update after warm-up": (demos("--steps=40"), "--steps=40 gives 40 env steps, not more than the 50 random "
-                                                     "warm-up steps: no update would happen (lower "
+                                                     "warm-up steps: at most one update would happen (lower "
                                                      "--policy.warmup_steps)"),
     "episode out of range": (demos("--dataset.episodes=[99]"), "--dataset.episodes: episode 99 does not exist: {demos} "
                                                                "has 4 episodes (0-3)"),

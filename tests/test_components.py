@@ -9,7 +9,7 @@ import torch
 
 from lerobot_sd2ail.diffusion import GaussianDiffusion, Mish
 from lerobot_sd2ail.discriminator import bce, discriminator_loss, surrogate_reward
-from lerobot_sd2ail.pedr import PrioritizedBuffer, SumTree
+from lerobot_sd2ail.pedr import ExpertReplay, PrioritizedBuffer, SumTree
 from lerobot_sd2ail.pseudo_experts import synthesize
 
 
@@ -128,6 +128,27 @@ def test_pedr_sampling_frequencies_match_probabilities():
     expected = buf.probabilities(torch.arange(10)).float() * draws
     chi2 = float(((counts - expected) ** 2 / expected).sum())
     assert chi2 < 27.9  # chi-square, 9 dof, p = 0.001
+
+
+@pytest.mark.parametrize(("n", "batch"), [(8, 3), (3, 7), (4, 8)])
+def test_expert_batches_split_over_trajectories_reach_every_trajectory_equally(n: int, batch: int):
+    """A batch of k takes k // n from each of n trajectories and one more from k mod n of them, drawn per batch:
+    over many batches each trajectory gives k / n rows a batch (also when k < n), in the batch's trajectory order."""
+    torch.manual_seed(0)
+    experts = ExpertReplay([torch.full((5, 1), float(i)) for i in range(n)], zeta=0.7, priority_eps=0.01,
+                           prioritized=True)
+    counts, draws = torch.zeros(n), 3000
+    for _ in range(draws):
+        idx, x, w = experts.sample(batch, eta=0.4)
+        sizes = torch.tensor([len(i) for i in idx])
+        assert sizes.sum() == batch and sizes.max() - sizes.min() <= 1 and len(w) == batch
+        assert torch.equal(x[:, 0], torch.repeat_interleave(torch.arange(n).float(), sizes))
+        counts += sizes
+    expected = draws * batch / n
+    if batch % n == 0:
+        assert torch.equal(counts, torch.full((n,), expected))
+    else:  # chi-square, n - 1 dof, p = 0.001
+        assert float(((counts - expected) ** 2 / expected).sum()) < {2: 16.3, 7: 24.3}[n - 1]
 
 
 def test_uniform_mode_and_fifo():
@@ -326,6 +347,14 @@ def test_gradient_penalty_of_a_logistic_discriminator_by_hand():
     by_hand = (d * (1 - d) * w.norm() - 1).pow(2).mean()  # grad_x D = D (1 - D) w
     assert gp.item() == pytest.approx(by_hand.item(), rel=1e-5)
     assert gp.requires_grad  # the penalty trains D
+    x_e = torch.cat([torch.zeros(4, 5), torch.ones(4, 5)])  # two trajectories of 4 rows; 4 agent rows of zeros
+    seen = []
+    disc.train_confidence = lambda x: seen.append(x.detach()) or torch.sigmoid(x @ w + b)
+    torch.set_rng_state(rng)
+    gradient_penalty(disc, x_e, torch.zeros(4, 5))
+    torch.set_rng_state(rng)
+    mix = torch.rand(4, 1)
+    assert torch.allclose(seen[0], mix * torch.tensor([[0.0], [0.0], [1.0], [1.0]]))  # rows 0, 2, 4, 6: both
 
 
 def test_buffers_resume_exactly_after_their_ring_wraps():

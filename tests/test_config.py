@@ -34,7 +34,7 @@ REFUSED = [
     ({"pseudo_to_real_ratio": 0}, "pseudo_to_real_ratio " + INT.format(1, 0)),
     ({"expert_batch_size": 0}, "expert_batch_size " + INT.format(1, 0)),
     ({"agent_batch_size": -2}, "agent_batch_size " + INT.format(1, -2)),
-    ({"replay_capacity": 0}, "replay_capacity " + INT.format(1, 0)),
+    ({"replay_capacity": 1}, "replay_capacity " + INT.format(2, 1)),
     ({"warmup_steps": -1}, "warmup_steps " + INT.format(0, -1)),
     ({"env_steps_per_update": 0}, "env_steps_per_update " + INT.format(1, 0)),
     ({"disc_updates_every": 0}, "disc_updates_every " + INT.format(1, 0)),

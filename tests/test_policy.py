@@ -212,8 +212,9 @@ def test_observation_statistics_come_from_the_selected_episodes_only(hopper_demo
     assert not torch.allclose(dataset_wide, policy.obs_mean, atol=1e-3)
 
 
-def test_raw_observations_when_normalisation_is_off(hopper_demos):
-    policy = make(hopper_demos, normalize_observations=False)
+@pytest.mark.parametrize("floor", [0.01, 2.0])
+def test_raw_observations_when_normalisation_is_off(hopper_demos, floor: float):
+    policy = make(hopper_demos, normalize_observations=False, obs_std_floor=floor)  # the floor bounds fitted stds only
     policy.forward({})
     assert torch.equal(policy.obs_mean, torch.zeros(11)) and torch.equal(policy.obs_std, torch.ones(11))
     obs = torch.randn(5, 11) * 3

@@ -168,6 +168,30 @@ def test_the_collector_steps_the_env_at_its_scale():
     assert not np.allclose(expected, wrong, atol=1e-4)  # the two scales are told apart
 
 
+@pytest.mark.parametrize(("env_task", "limit"), [("Hopper-v5", 30), ("Walker2d-v5", 1000)])
+def test_training_episodes_end_at_env_episode_length_on_the_task_lerobot_train_evaluates(hopper_demos, env_task,
+                                                                                          limit):
+    """--env.episode_length=30 cuts every training episode at 30 env steps (truncated, bootstrapped); an --env.task
+    other than the trained one leaves the task's own 1000 (ignore_terminations: no fall ends one either)."""
+    from types import SimpleNamespace
+
+    from lerobot_sd2ail.context import TrainContext
+    from lerobot_sd2ail.online import OnlineRun
+
+    policy = make(hopper_demos)
+    x = policy.model_input(np.zeros((5, policy.config.obs_dim)), np.zeros((5, policy.config.action_dim)))
+    context = TrainContext(50, 0, None, "mujoco", env_task, {}, None, 1, 0, SimpleNamespace(), episode_length=30)
+    collector = OnlineRun.start(policy.config, context, [x]).collector
+    replay = AgentReplay(100, policy.config.obs_dim, policy.config.action_dim)
+    for _ in range(65):
+        collector.step(np.zeros(policy.config.action_dim), replay)
+    assert collector.env.spec.max_episode_steps == limit
+    assert collector.episodes == 65 // limit and collector.episode_length == 65 % limit
+    assert not replay.storage["terminated"][:65].any()  # a time limit is bootstrapped
+    resets = (replay.storage["next_obs"][:64] != replay.storage["obs"][1:65]).any(1)
+    assert resets.nonzero().flatten().tolist() == list(range(limit - 1, 64, limit))
+
+
 def test_predict_action_chunk_is_one_deterministic_env_scale_action(pendulum_demos):
     policy = make(pendulum_demos, PENDULUM)
     obs = torch.randn(5, 4)

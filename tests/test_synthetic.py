@@ -121,6 +121,14 @@ def test_synthesize_writes_exactly_the_candidates_whose_d_beats_tau(hopper_demos
     assert (recorded["frames"], recorded["candidates"], recorded["passed"]) == (10, 64, 32)
 
 
+def test_sampled_pseudo_experts_keep_a_generating_step_past_float32s_integers(hopper_demos):
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    config = SD2AILConfig(device="cpu", disc_hidden_dim=32, actor_hidden_dims=[32], critic_hidden_dims=[32])
+    step = 2**24 + 1  # float32 holds every integer only up to 2^24
+    data, _, _ = synthetic.sample_checkpoint(make_policy(config, ds_meta=meta), 4, 1e-6, step, batch_size=8)
+    assert data.generated_at_step.dtype == np.int64 and data.generated_at_step.tolist() == [step] * 4
+
+
 @pytest.mark.slow
 def test_without_expert_dataset_synthesize_starts_from_the_checkpoints_own_expert_data(tmp_path):
     """The bundled checkpoint records its expert data (local/hopper_expert, episode 0): found under $HF_LEROBOT_HOME,

@@ -56,7 +56,8 @@ def data_args(root: Path, episodes: str | None = "[0]") -> list[str]:
 def trained(hopper_demos, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("train") / "run"
     args = [*TINY, *data_args(hopper_demos), "--steps=200", "--save_freq=100", "--eval_freq=200",
-            "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.actor_ema_tau=0.05", f"--output_dir={out}"]
+            "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.actor_ema_tau=0.05", "--env.episode_length=20",
+            f"--output_dir={out}"]
     result = train(args)
     log = result.stdout + result.stderr
     assert "1 expert trajectories" in log  # --dataset.episodes=[0] is what PEDR sees
@@ -88,8 +89,11 @@ def test_train_writes_checkpoints_with_buffers(trained: Path, hopper_demos: Path
     assert ((priority > 0) & (priority <= 1)).all() and (priority < 1).any()
     # agent transitions chain: s'_t = s_{t+1} except where an episode ended and the env was reset
     scalars = json.loads((last / "sd2ail_state" / "state.json").read_text())
-    breaks = int((state["agent.next_obs"][:-1] != state["agent.obs"][1:]).any(1).sum())
-    assert scalars["env.episodes"] - 1 <= breaks <= scalars["env.episodes"]
+    breaks = (state["agent.next_obs"][:-1] != state["agent.obs"][1:]).any(1).nonzero().flatten()
+    assert scalars["env.episodes"] - 1 <= len(breaks) <= scalars["env.episodes"]
+    # --env.episode_length=20 ends the training episodes too: some at 20 steps, none later (the run's seed falls later)
+    lengths = torch.diff(breaks, prepend=torch.tensor([-1]))
+    assert lengths.max() == 20 and scalars["env.episode_length"] <= 20
 
 
 def assert_eval_matches_plain_gym(model: Path, out: Path, episodes: int = 2) -> None:
@@ -391,7 +395,9 @@ def hopper_is_healthy(observations: np.ndarray) -> list[bool]:
 @pytest.mark.slow
 @pytest.mark.parametrize("tamper, message", [
     (lambda t: t.__setitem__("expert0.data", torch.cat([t["expert0.data"]] * 2)),
-     "saved buffer 'expert0' holds (120, 14) (count 60, position 0) but this run's holds at most (60, 14)"),
+     "the saved expert buffer 'expert0' ((120, 14)) holds other frames than the selected expert trajectory 0 ((60, "
+     "14)): resume with the checkpoint's --dataset.episodes / --policy.expert_episodes"),
+    (lambda t: t["expert0.data"][5].add_(0.5), "the saved expert buffer 'expert0' ((60, 14)) holds other frames"),
     (lambda t: t.pop("rng_state"), "does not fit this run (KeyError: 'rng_state')"),
 ])
 def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(trained: Path, tmp_path: Path, tamper,
