@@ -29,7 +29,7 @@ from lerobot_sd2ail.datasets import (
     DatasetValidationError,
     read_sd2ail_metadata,
 )
-from lerobot_sd2ail.envs import time_limit_in
+from lerobot_sd2ail.envs import make_option_in
 from lerobot_sd2ail.errors import CheckpointError, InputError, plugin_error_in_chain
 from lerobot_sd2ail.process import tune_allocator
 from lerobot_sd2ail.recording import load_policy, rollout
@@ -42,7 +42,7 @@ def _json_object(text: str) -> dict:
         raise argparse.ArgumentTypeError(f"not valid JSON ({e})") from e
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"expected a JSON object, got {text}")
-    if problem := time_limit_in(value, "record takes --max-steps"):
+    if problem := make_option_in(value, "record takes --max-steps"):
         raise argparse.ArgumentTypeError(problem)
     nested = [k for k, v in value.items() if not isinstance(v, (bool, int, float, str))]
     if nested:
@@ -290,7 +290,8 @@ def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--compile", action="store_true", help="torch.compile the diffusion passes (pays off from "
                         "~10^5 candidates; falls back to eager where it does not work)")
     parser.add_argument("--push-to-hub", action="store_true", help="push the dataset to the Hub as --repo-id")
-    parser.add_argument("--private", action="store_true", help="create the Hub repo as private")
+    parser.add_argument("--private", action="store_true",
+                        help="create the Hub repo as private (refused for an existing public one)")
     parser.set_defaults(run=run_synthesize)
 
 
@@ -313,7 +314,8 @@ def add_push(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--repo-id", type=_repo_id, required=True,
                         help="dataset repo id on the Hub, e.g. user/hopper-pseudo-experts")
     parser.add_argument("--root", type=Path, help="the local dataset (default $HF_LEROBOT_HOME/<repo-id>)")
-    parser.add_argument("--private", action="store_true", help="create the Hub repo as private")
+    parser.add_argument("--private", action="store_true",
+                        help="create the Hub repo as private (refused for an existing public one)")
     parser.set_defaults(run=run_push)
 
 

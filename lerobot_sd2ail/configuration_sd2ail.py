@@ -18,7 +18,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.cpu_linear import LINEAR_BACKENDS
-from lerobot_sd2ail.envs import time_limit_in
+from lerobot_sd2ail.envs import make_option_in
 from lerobot_sd2ail.errors import ConfigError
 from lerobot_sd2ail.preflight import check_dataset_selection
 
@@ -260,7 +260,7 @@ class SD2AILConfig(PreTrainedConfig):
         if self.fallen_tail_steps is not None and (self.fallen_tail_steps < 0 or not self.ignore_terminations):
             raise ConfigError(f"fallen_tail_steps must be >= 0 and needs ignore_terminations=true, got "
                               f"{self.fallen_tail_steps}")
-        if problem := time_limit_in(self.env_task_kwargs, "lerobot-train's --env.episode_length sets it"):
+        if problem := make_option_in(self.env_task_kwargs, "lerobot-train's --env.episode_length sets it"):
             raise ConfigError(f"env_task_kwargs={self.env_task_kwargs}: {problem}")
         if self.eval_actor not in EVAL_ACTORS:
             raise ConfigError(f"eval_actor must be one of {EVAL_ACTORS}, got '{self.eval_actor}'")

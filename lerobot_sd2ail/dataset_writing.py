@@ -40,6 +40,9 @@ def check_new_root(root: Path) -> None:
     created: its nearest existing parent must be a writable folder."""
     if root.exists():
         raise DatasetValidationError(f"output folder {root} already exists; choose a new --root")
+    if root.is_symlink():  # a link to nothing (an unmounted drive): the dataset could not be moved there at the end
+        raise DatasetValidationError(f"output folder {root} is a link to {os.readlink(root)}, which does not exist; "
+                                     "choose a new --root")
     parent = Path(os.path.abspath(root)).parent
     while not parent.exists():
         parent = parent.parent

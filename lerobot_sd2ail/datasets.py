@@ -22,7 +22,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetad
 from lerobot.datasets.utils import load_info, load_tasks
 from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
 
-from lerobot_sd2ail.envs import TaskKwargs, UnknownTaskError, task_spaces
+from lerobot_sd2ail.envs import TaskKwargs, TaskKwargsError, UnknownTaskError, task_spaces
 from lerobot_sd2ail.errors import InputError
 
 REWARD = "next.reward"
@@ -99,10 +99,8 @@ def data_format(task: str, task_kwargs: TaskKwargs | None = None) -> DataFormat:
     """The dims, fps and action bounds of `task`, read from the real env (built once per task and kwargs)."""
     try:
         spaces = task_spaces(task, task_kwargs)
-    except UnknownTaskError as e:
+    except (UnknownTaskError, TaskKwargsError) as e:
         raise DatasetValidationError(str(e)) from e
-    except (TypeError, gym.error.Error) as e:
-        raise DatasetValidationError(f"{task} does not accept task kwargs {task_kwargs}: {e}") from e
     for name, space in {"observations": spaces.observation, "actions": spaces.action}.items():
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise DatasetValidationError(f"{task} {name} are {space}, but expert datasets need 1-D Box spaces")

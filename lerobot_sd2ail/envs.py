@@ -29,6 +29,18 @@ class UnknownTaskError(InputError):
     """Raised when a task id is not a registered Gymnasium environment."""
 
 
+class TaskKwargsError(InputError):
+    """Task kwargs that the task refuses when it is made, reset or stepped once; `reason`: the task's own message."""
+
+    def __init__(self, task: str, task_kwargs: Mapping[str, Any], reason: str):
+        super().__init__(f"{task} does not accept task kwargs {dict(task_kwargs)}: {reason}")
+        self.reason = reason
+
+
+ENV_ERRORS = (TypeError, ValueError, OSError, ArithmeticError, gym.error.Error)  # what a bad kwarg makes a task raise
+RENDER_OPTIONS = ("render_mode", "width", "height")
+
+
 def task_spec(task: str) -> gym.envs.registration.EnvSpec:
     """The Gymnasium spec of `task`, or a clear error listing the paper's tasks."""
     try:
@@ -62,10 +74,13 @@ def prepare_rendering() -> None:
         logger.info("sd2ail: MUJOCO_GL=%s (headless rendering; set MUJOCO_GL to choose another backend)", choice)
 
 
-def time_limit_in(task_kwargs: Mapping[str, Any], instead: str) -> str | None:
-    """Why `task_kwargs` cannot go to gym.make: they hold its own time limit (`instead`: what sets it)."""
+def make_option_in(task_kwargs: Mapping[str, Any], instead: str) -> str | None:
+    """Why `task_kwargs` cannot go to gym.make: they hold one of its own options, the time limit (`instead`: what
+    sets it) or a rendering option (the env sets those itself)."""
     if "max_episode_steps" in task_kwargs:
         return f"max_episode_steps is gym.make's time limit, not a task kwarg ({instead})"
+    if rendering := [k for k in RENDER_OPTIONS if k in task_kwargs]:
+        return f"{rendering[0]} is a rendering option of gym.make, not a task kwarg"
     return None
 
 
@@ -121,9 +136,19 @@ def task_spaces(task: str, task_kwargs: TaskKwargs | None = None) -> TaskSpaces:
 
 @functools.cache
 def _task_spaces(task: str, task_kwargs: tuple[tuple[str, bool | int | float | str], ...]) -> TaskSpaces:
-    env = make_task_env(task, dict(task_kwargs))
+    """Also resets the env and takes one zero-action step: a kwarg of the wrong type fails there, not mid-run."""
+    kwargs = dict(task_kwargs)
     try:
+        env = make_task_env(task, kwargs)
+    except ENV_ERRORS as e:
+        raise TaskKwargsError(task, kwargs, str(e)) from e
+    try:
+        env.reset(seed=0)
+        if isinstance(env.action_space, gym.spaces.Box):
+            env.step(np.zeros(env.action_space.shape, dtype=env.action_space.dtype))
         return TaskSpaces(env.observation_space, env.action_space, int(round(env.metadata.get("render_fps", 30))))
+    except ENV_ERRORS as e:
+        raise TaskKwargsError(task, kwargs, str(e)) from e
     finally:
         env.close()
 
@@ -225,13 +250,13 @@ class MujocoEnv(EnvConfig):
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"--env.episode_length must be >= 1 (or unset: the task's own limit), got "
                               f"{self.episode_length}")
-        if problem := time_limit_in(self.task_kwargs, "set --env.episode_length"):
+        if problem := make_option_in(self.task_kwargs, "set --env.episode_length"):
             raise ConfigError(f"--env.task_kwargs={self.task_kwargs}: {problem}")
         register_task(self.task)
         try:
             spaces = task_spaces(self.task, self.task_kwargs)
-        except (TypeError, gym.error.Error) as e:
-            raise ConfigError(f"{self.task} does not accept --env.task_kwargs={self.task_kwargs}: {e}") from e
+        except TaskKwargsError as e:
+            raise ConfigError(f"{self.task} does not accept --env.task_kwargs={self.task_kwargs}: {e.reason}") from e
         if self.fps <= 0:
             self.fps = spaces.fps
         self.features = {

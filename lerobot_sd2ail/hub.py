@@ -53,6 +53,9 @@ def _reason(e: BaseException, endpoint: str) -> str:
     if isinstance(e, HfHubHTTPError) and not isinstance(e, LocalEntryNotFoundError):
         status = e.response.status_code if e.response is not None else None
         server = (e.server_message or "").strip().replace("\n", " ")
+        if isinstance(e, RepositoryNotFoundError) and not get_token():  # the Hub's 401 to a missing or private repo
+            return (f"the repository does not exist on {endpoint}, or it is private and there is no Hugging Face token "
+                    "(check the id; set HF_TOKEN or run `hf auth login`)")
         if status in (401, 403) and not get_token():
             return "no Hugging Face token (set HF_TOKEN or run `hf auth login`)"
         if status in (401, 403):
@@ -186,6 +189,9 @@ def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
     with hub_errors(f"push dataset {repo_id}", local=root), _staged_with_card(root, repo_id) as staged:
         api = HfApi()
         created = _create_dataset_repo(api, repo_id, private)
+        if private and not created and not api.repo_info(repo_id, repo_type="dataset").private:
+            raise InputError(f"--private: the dataset repo {repo_id} already exists and is public; nothing was "
+                             "uploaded (make it private on the Hub first, or push without --private)")
         try:
             commit = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=staged,
                                        commit_message="Upload SD2AIL pseudo-expert dataset",

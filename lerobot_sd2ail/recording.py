@@ -46,6 +46,10 @@ class LeRobotPolicy:
 
     def __init__(self, path: Path, task: str, task_kwargs: TaskKwargs | None, deterministic: bool):
         self.config = read_policy_config(path, path)
+        trained_on = getattr(self.config, "env_task", None)  # an sd2ail checkpoint names its task
+        if trained_on is not None and trained_on != task:
+            raise DatasetValidationError(f"policy {path} was trained on {trained_on}, not {task}: record with --task "
+                                         f"{trained_on}")
         spaces = data_format(task, task_kwargs)
         obs_dim, act_dim = spaces.obs_dim, spaces.act_dim
         for features, key, dim in ((self.config.input_features, OBS_STATE, obs_dim),
@@ -96,7 +100,7 @@ def load_policy(spec: str, task: str, task_kwargs: TaskKwargs | None = None, det
 
 def _checked_action(raw: Any, spaces: DataFormat, task: str, episode: int, step: int, clip: bool) -> np.ndarray:
     """The policy's action as float32 of the task's shape, finite and inside its bounds (clipped there if `clip`)."""
-    action = np.asarray(raw)
+    action = np.asarray(raw.detach().cpu() if isinstance(raw, torch.Tensor) else raw)  # a tensor may need grad
     where = f"at episode {episode} step {step}"
     if action.dtype.kind not in "fiu" or action.size != spaces.act_dim:
         raise DatasetValidationError(

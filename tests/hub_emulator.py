@@ -7,7 +7,8 @@ commits, validate-yaml, the LFS batch API with PUT uploads, HEAD/GET resolve, re
 otherwise) of a write token (READ_TOKEN's are answered 403), and a repo is created, written to (commits, LFS uploads,
 tags, branches) or deleted only in the token user's namespace or an organisation where the user's role is not read (403
 otherwise; namespaces compared ignoring case); unknown repos, revisions and files answer 404 with the Hub's
-`X-Error-Code`, so the client raises its own typed errors. Repos are never Xet-enabled: the Xet upload path of real new
+`X-Error-Code`, so the client raises its own typed errors (an unknown or private repo answers a request without a token
+401, as the Hub does). Repos are never Xet-enabled: the Xet upload path of real new
 Hub repos cannot be exercised offline. `die_during(method, path_part)` makes the server drop the connection mid-request
 and stop listening; `fail_once(method, path_part, status)` answers the next such request with that HTTP error and keeps
 serving; `answer(path_part, status, message)` gives an error answer to every such request (an expired token's 401, a
@@ -179,7 +180,7 @@ class HubEmulator:
     def _get(self, kind: str, repo_id: str, user: str | None) -> Repo:
         repo = self.repos.get((kind, repo_id))
         if repo is None or (repo.private and user is None):
-            raise HubHTTPError(404, "Repository not found", "RepoNotFound")
+            raise HubHTTPError(401 if user is None else 404, "Repository not found", "RepoNotFound")
         return repo
 
     def _create_repo(self, user, body, **_) -> tuple[int, dict, bytes]:

@@ -152,6 +152,10 @@ CLI_CASES = {
                                       "argument --task-kwargs: max_episode_steps is gym.make's time limit"),
     "bad task kwargs": (lambda tmp: [*d4rl(tmp), "--task-kwargs", '{"bogus": 1}'], 2,
                         "error: Hopper-v5 does not accept task kwargs {'bogus': 1}"),
+    "task kwargs a step refuses": (lambda tmp: [*d4rl(tmp), "--task-kwargs", '{"frame_skip": 0}'], 2,
+                                   "error: Hopper-v5 does not accept task kwargs {'frame_skip': 0}: "),
+    "task kwargs with a render option": (lambda tmp: [*d4rl(tmp), "--task-kwargs", '{"width": 64}'], 2,
+                                         "argument --task-kwargs: width is a rendering option of gym.make"),
     "unknown task, before the source is read": (not_hdf5, 2,
                                                 "error: unknown task 'Hopperr-v5': not a registered Gymnasium"),
     "minari metadata not JSON": (lambda tmp: minari_with_metadata(tmp, "{bad"), 2,
@@ -174,6 +178,9 @@ CLI_CASES = {
     "wrong action shape": (record(f"{__name__}:four_dim_policy"), 2,
                            "error: policy returned an action of shape (4,) and dtype float64 at episode 0 step 0 "
                            "but Hopper-v5 actions have shape (3,)"),
+    "checkpoint of another task": (lambda tmp: [*record(str(EXPERTS / "halfcheetah"))(tmp), "--task", "Walker2d-v5"], 2,
+                                   f"error: policy {EXPERTS / 'halfcheetah'} was trained on HalfCheetah-v5, not "
+                                   "Walker2d-v5: record with --task HalfCheetah-v5"),
     "nan action": (record(f"{__name__}:nan_policy"), 2,
                    "error: policy returned a non-finite action [nan, nan, nan] at episode 0 step 0"),
     "action 5.0": (record(f"{__name__}:strong_policy"), 2,

@@ -140,6 +140,13 @@ def test_values_at_the_edge_of_each_range_are_accepted(overrides: dict):
     ({"render_height": -3}, "--env.render_height must be >= 1, got -3"),
     ({"episode_length": 0}, "--env.episode_length must be >= 1 (or unset: the task's own limit), got 0"),
     ({"task_kwargs": {"bogus": 1}}, "Hopper-v5 does not accept --env.task_kwargs={'bogus': 1}: "),
+    ({"task_kwargs": {"xml_file": "nope.xml"}}, "Hopper-v5 does not accept --env.task_kwargs={'xml_file': "
+                                                "'nope.xml'}: "),
+    ({"task_kwargs": {"frame_skip": 0}}, "Hopper-v5 does not accept --env.task_kwargs={'frame_skip': 0}: "),
+    ({"task_kwargs": {"ctrl_cost_weight": "x"}}, "Hopper-v5 does not accept --env.task_kwargs={'ctrl_cost_weight': "
+                                                 "'x'}: "),  # fails at the first step, not when the env is made
+    ({"task_kwargs": {"render_mode": "rgb_array"}}, "--env.task_kwargs={'render_mode': 'rgb_array'}: render_mode is a "
+                                                    "rendering option of gym.make, not a task kwarg"),
     ({"task_kwargs": {"max_episode_steps": 100}}, "--env.task_kwargs={'max_episode_steps': 100}: max_episode_steps is "
                                                   "gym.make's time limit, not a task kwarg (set --env.episode_length)"),
 ])

@@ -156,6 +156,19 @@ def test_record_deterministic(tmp_path: Path, capsys):
     assert read_sd2ail_metadata(tmp_path / "ds")["source"]["deterministic"] is True
 
 
+def torch_policy(observation: np.ndarray) -> torch.Tensor:
+    """tanh_policy as a tensor that requires grad (a network called without torch.no_grad)."""
+    return torch.tanh(3.0 * torch.as_tensor(observation[:3]).float().requires_grad_(True))
+
+
+def test_record_takes_a_tensor_action_that_requires_grad(tmp_path: Path, capsys):
+    argv = ["record", "--policy.path", f"{__name__}:torch_policy", "--episodes", "1", "--max-steps", "10"]
+    code, _ = run_cli(argv + output_args(tmp_path / "ds"), capsys)
+    assert code == 0
+    expected = replay(lambda obs: torch_policy(obs).detach().numpy(), 1, 0, 10)["action"]
+    np.testing.assert_array_equal(frames(tmp_path / "ds")["action"], expected)
+
+
 def foreign_dataset(root: Path, features: dict) -> Path:
     """A LeRobotDataset written by LeRobot alone (no meta/sd2ail.json): one 3-frame Hopper-v5 episode."""
     dataset = LeRobotDataset.create(REPO_ID, 125, features, root=root, use_videos=False)
@@ -277,6 +290,15 @@ def test_existing_output_folder_is_refused_untouched(tmp_path: Path, capsys):
     code, err = run_cli(argv, capsys)
     assert code == 2 and err.strip() == f"error: output folder {root} already exists; choose a new --root"
     assert [p.name for p in root.iterdir()] == ["keep.txt"] and (root / "keep.txt").read_text() == "mine"
+
+
+def test_an_output_link_to_nothing_is_refused_before_recording(tmp_path: Path, capsys):
+    root = tmp_path / "ds"
+    root.symlink_to(tmp_path / "unmounted" / "ds")
+    code, err = run_cli(["record", "--policy.path", POLICY, "--episodes", "1"] + output_args(root), capsys)
+    assert code == 2 and err.strip() == (f"error: output folder {root} is a link to {tmp_path / 'unmounted' / 'ds'}, "
+                                         "which does not exist; choose a new --root")
+    assert root.is_symlink() and [p.name for p in tmp_path.iterdir()] == ["ds"]  # nothing written, the link kept
 
 
 def test_an_output_folder_that_cannot_be_created_is_refused_before_recording(tmp_path: Path, capsys):

@@ -298,12 +298,16 @@ def test_server_dying_mid_upload_is_a_clear_error_and_keeps_local_files(seeded_r
 
 
 @pytest.mark.slow
-def test_unknown_repo_is_a_clear_error(hub, tmp_path):
+@pytest.mark.parametrize(("token", "problem"), [
+    (True, "(check the id; a private repo needs a token)"),
+    (False, "or it is private and there is no Hugging Face token (check the id; set HF_TOKEN or run `hf auth login`)"),
+])
+def test_unknown_repo_is_a_clear_error(hub, tmp_path, token: bool, problem: str):
     result = run([BIN / "lerobot-sd2ail", "synthesize", "--policy.path=user/no-such-model", "--num-samples", "10",
-                  "--repo-id", "user/x", "--root", tmp_path / "x"], hub_env(hub, tmp_path / "hf"), check=False)
+                  "--repo-id", "user/x", "--root", tmp_path / "x"], hub_env(hub, tmp_path / "hf", token), check=False)
     assert result.returncode == 1
     assert error_line(result) == (f"error: cannot download model user/no-such-model: the repository does not exist "
-                                  f"on {hub.url} (check the id; a private repo needs a token)")
+                                  f"on {hub.url}{' ' if token else ', '}{problem}")
     assert not (tmp_path / "x").exists()
 
 
@@ -397,6 +401,19 @@ def test_lerobot_train_refuses_a_pseudo_export_it_cannot_push_before_it_trains(h
                                   "the end of training: the Hugging Face token is user's, which cannot write to the "
                                   "namespace 'someone' (it can write to 'user', 'lab')")
     assert not (out / "checkpoints").exists() and "Training:" not in result.stderr
+
+
+@pytest.mark.slow
+def test_a_private_push_into_an_existing_public_repo_is_refused_before_any_upload(synthesized, hub, tmp_path):
+    repo_id = "user/public-already"
+    stored = hub.repos[("dataset", repo_id)] = Repo("dataset", repo_id, private=False)
+    head = stored.commit("main", {"README.md": b"mine"}, "initial commit").oid
+    result = run([BIN / "lerobot-sd2ail", "push", "--root", synthesized, "--repo-id", repo_id, "--private"],
+                 hub_env(hub, tmp_path / "hf"), check=False)
+    assert result.returncode == 2
+    assert error_line(result) == (f"error: --private: the dataset repo {repo_id} already exists and is public; nothing "
+                                  "was uploaded (make it private on the Hub first, or push without --private)")
+    assert stored.branches["main"] == head and not stored.private
 
 
 @pytest.mark.slow
