@@ -180,7 +180,7 @@ def run_synthesize(args: argparse.Namespace) -> int:
     if args.private and not args.push_to_hub:
         raise InputError("--private is the visibility of the Hub repo: it needs --push-to-hub")
     if args.push_to_hub:  # before the sampling, not after it
-        hub.check_can_push(f"--push-to-hub {args.repo_id}", args.repo_id)
+        hub.check_can_push(f"--push-to-hub {args.repo_id}", args.repo_id, private_dataset=args.private)
     if args.start == "noise":  # before the checkpoint is loaded (or downloaded)
         _check_no_expert_frames(args)
     torch.set_num_threads(args.threads)

@@ -30,11 +30,13 @@ class UnknownTaskError(InputError):
 
 
 class TaskKwargsError(InputError):
-    """Task kwargs that the task refuses when it is made, reset or stepped once; `reason`: the task's own message."""
+    """Task kwargs that the task refuses when it is made, reset or stepped once (or, without kwargs, a task that cannot
+    be made here); `reason`: the task's own message, on one line."""
 
-    def __init__(self, task: str, task_kwargs: Mapping[str, Any], reason: str):
-        super().__init__(f"{task} does not accept task kwargs {dict(task_kwargs)}: {reason}")
-        self.reason = reason
+    def __init__(self, task: str, task_kwargs: Mapping[str, Any], error: BaseException):
+        self.reason = " ".join(str(error).split()) or type(error).__name__
+        what = f"does not accept task kwargs {dict(task_kwargs)}" if task_kwargs else "cannot be made"
+        super().__init__(f"{task} {what}: {self.reason}")
 
 
 ENV_ERRORS = (TypeError, ValueError, OSError, ArithmeticError, gym.error.Error)  # what a bad kwarg makes a task raise
@@ -80,7 +82,7 @@ def make_option_in(task_kwargs: Mapping[str, Any], instead: str) -> str | None:
     if "max_episode_steps" in task_kwargs:
         return f"max_episode_steps is gym.make's time limit, not a task kwarg ({instead})"
     if rendering := [k for k in RENDER_OPTIONS if k in task_kwargs]:
-        return f"{rendering[0]} is a rendering option of gym.make, not a task kwarg"
+        return f"{rendering[0]} is set by the env's own rendering, not a task kwarg"
     return None
 
 
@@ -140,15 +142,17 @@ def _task_spaces(task: str, task_kwargs: tuple[tuple[str, bool | int | float | s
     kwargs = dict(task_kwargs)
     try:
         env = make_task_env(task, kwargs)
+    except InputError:
+        raise
     except ENV_ERRORS as e:
-        raise TaskKwargsError(task, kwargs, str(e)) from e
+        raise TaskKwargsError(task, kwargs, e) from e
     try:
         env.reset(seed=0)
         if isinstance(env.action_space, gym.spaces.Box):
             env.step(np.zeros(env.action_space.shape, dtype=env.action_space.dtype))
         return TaskSpaces(env.observation_space, env.action_space, int(round(env.metadata.get("render_fps", 30))))
     except ENV_ERRORS as e:
-        raise TaskKwargsError(task, kwargs, str(e)) from e
+        raise TaskKwargsError(task, kwargs, e) from e
     finally:
         env.close()
 
@@ -256,6 +260,8 @@ class MujocoEnv(EnvConfig):
         try:
             spaces = task_spaces(self.task, self.task_kwargs)
         except TaskKwargsError as e:
+            if not self.task_kwargs:
+                raise
             raise ConfigError(f"{self.task} does not accept --env.task_kwargs={self.task_kwargs}: {e.reason}") from e
         if self.fps <= 0:
             self.fps = spaces.fps

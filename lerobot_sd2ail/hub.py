@@ -23,6 +23,7 @@ from draccus.utils import DraccusException
 from huggingface_hub import HfApi, constants, get_token, snapshot_download
 from huggingface_hub.errors import (
     EntryNotFoundError,
+    GatedRepoError,
     HfHubHTTPError,
     HFValidationError,
     LocalEntryNotFoundError,
@@ -53,7 +54,8 @@ def _reason(e: BaseException, endpoint: str) -> str:
     if isinstance(e, HfHubHTTPError) and not isinstance(e, LocalEntryNotFoundError):
         status = e.response.status_code if e.response is not None else None
         server = (e.server_message or "").strip().replace("\n", " ")
-        if isinstance(e, RepositoryNotFoundError) and not get_token():  # the Hub's 401 to a missing or private repo
+        if isinstance(e, RepositoryNotFoundError) and not isinstance(e, GatedRepoError) and not get_token():
+            # the Hub's 401 to a missing or private repo
             return (f"the repository does not exist on {endpoint}, or it is private and there is no Hugging Face token "
                     "(check the id; set HF_TOKEN or run `hf auth login`)")
         if status in (401, 403) and not get_token():
@@ -137,11 +139,12 @@ def push_pseudo_export(policy: TrainedPolicy, output_dir: Path) -> None:
 
 
 # ---------------------------------------------------------------- datasets
-def check_can_push(what: str, repo_id: str | None) -> None:
+def check_can_push(what: str, repo_id: str | None, private_dataset: bool = False) -> None:
     """Before work whose result is to be pushed to `repo_id` (`what` names the option): the Hub is online, a token is
     set, and the Hub says it may write to the repo's namespace (its user's, or an organisation's where the user's role
-    is not read; a fine-grained token's scopes are left to the Hub). A Hub that does not answer whoami (a rate limit,
-    an outage) is only a warning: the push at the end reports its own failure."""
+    is not read; a fine-grained token's scopes are left to the Hub); with `private_dataset`, the dataset repo is new or
+    private. A Hub that does not answer whoami (a rate limit, an outage) is only a warning: the push at the end reports
+    its own failure."""
     if constants.HF_HUB_OFFLINE:
         raise InputError(f"{what}: HF_HUB_OFFLINE is set, so nothing can be pushed")
     token = get_token()
@@ -167,6 +170,20 @@ def check_can_push(what: str, repo_id: str | None) -> None:
     if namespace.casefold() not in {n.casefold() for n in namespaces}:  # ignoring case: a wrong refusal costs a run
         raise InputError(f"{what}: the Hugging Face token is {user}'s, which cannot write to the namespace "
                          f"{namespace!r} (it can write to {', '.join(map(repr, namespaces))})")
+    if private_dataset and repo_id:
+        with hub_errors(f"check the dataset repo {repo_id}"):
+            _refuse_public(HfApi(), repo_id, what)
+
+
+def _refuse_public(api: HfApi, repo_id: str, what: str) -> None:
+    """An InputError if the dataset repo exists and is public (a private push must not land in it)."""
+    try:
+        public = not api.repo_info(repo_id, repo_type="dataset").private
+    except RepositoryNotFoundError:
+        return
+    if public:
+        raise InputError(f"{what}: the dataset repo {repo_id} exists and is public, and --private asks for a private "
+                         "one; nothing was uploaded (make it private on the Hub first, or push without --private)")
 
 
 @functools.lru_cache(maxsize=4)
@@ -189,9 +206,8 @@ def push_dataset(root: Path, repo_id: str, private: bool | None = None) -> str:
     with hub_errors(f"push dataset {repo_id}", local=root), _staged_with_card(root, repo_id) as staged:
         api = HfApi()
         created = _create_dataset_repo(api, repo_id, private)
-        if private and not created and not api.repo_info(repo_id, repo_type="dataset").private:
-            raise InputError(f"--private: the dataset repo {repo_id} already exists and is public; nothing was "
-                             "uploaded (make it private on the Hub first, or push without --private)")
+        if private and not created:
+            _refuse_public(api, repo_id, f"push dataset {repo_id}")
         try:
             commit = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=staged,
                                        commit_message="Upload SD2AIL pseudo-expert dataset",

@@ -48,7 +48,8 @@ class SD2AILPolicy(SD2AILModel):
             check_can_push(f"--policy.repo_id={config.repo_id} pushes the model at the end of training", config.repo_id)
             if config.pseudo_export_repo_id:
                 check_can_push(f"--policy.pseudo_export_repo_id={config.pseudo_export_repo_id} pushes the "
-                               "pseudo-experts at the end of training", config.pseudo_export_repo_id)
+                               "pseudo-experts at the end of training", config.pseudo_export_repo_id,
+                               private_dataset=bool(config.private))
         if dataset_meta is not None:  # the task and the env's action bounds, which the model is built with
             resolve_task(config, context, dataset_meta)
         super().__init__(config, dataset_stats)

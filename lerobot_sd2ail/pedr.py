@@ -180,8 +180,8 @@ class ExpertReplay:
         """(per-buffer indices, samples, weights) with the batch split as evenly as possible over trajectories."""
         n, device = len(self.buffers), self.buffers[0].data.device
         sizes = [batch_size // n] * n
-        if batch_size % n:  # no draw where n divides the batch (one trajectory, the reference's sizes)
-            for i in torch.randperm(n, device=device)[: batch_size % n].tolist():
+        if batch_size % n:  # no draw where n divides the batch; on the CPU stream: no wait on the device
+            for i in torch.randperm(n)[: batch_size % n].tolist():
                 sizes[i] += 1
         parts = [buf.sample(size, eta) if size else None for buf, size in zip(self.buffers, sizes, strict=True)]
         idx = [p[0] if p else torch.zeros(0, dtype=torch.long, device=device) for p in parts]
@@ -210,7 +210,7 @@ class ExpertReplay:
         for k, buf in enumerate(self.buffers):
             saved, selected = tensors[f"expert{k}.data"], buf.data[: buf.count]
             if saved.shape != selected.shape or not torch.allclose(saved.to(selected), selected, atol=1e-5):
-                raise ValueError(f"the saved expert buffer 'expert{k}' ({tuple(saved.shape)}) holds other frames than "
-                                 f"the selected expert trajectory {k} ({tuple(selected.shape)}): resume with the "
+                raise ValueError(f"the saved expert buffer 'expert{k}' holds {saved.shape[0]} frames that are not the "
+                                 f"{selected.shape[0]} of the selected expert trajectory {k}: resume with the "
                                  "checkpoint's --dataset.episodes / --policy.expert_episodes")
             buf.load_state_dict(f"expert{k}", tensors, scalars)

@@ -148,7 +148,7 @@ def test_expert_batches_split_over_trajectories_reach_every_trajectory_equally(n
     if batch % n == 0:
         assert torch.equal(counts, torch.full((n,), expected))
     else:  # chi-square, n - 1 dof, p = 0.001
-        assert float(((counts - expected) ** 2 / expected).sum()) < {2: 16.3, 7: 24.3}[n - 1]
+        assert float(((counts - expected) ** 2 / expected).sum()) < {2: 13.8, 7: 24.3}[n - 1]
 
 
 def test_uniform_mode_and_fifo():

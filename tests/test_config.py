@@ -143,17 +143,19 @@ def test_values_at_the_edge_of_each_range_are_accepted(overrides: dict):
     ({"task_kwargs": {"xml_file": "nope.xml"}}, "Hopper-v5 does not accept --env.task_kwargs={'xml_file': "
                                                 "'nope.xml'}: "),
     ({"task_kwargs": {"frame_skip": 0}}, "Hopper-v5 does not accept --env.task_kwargs={'frame_skip': 0}: "),
+    ({"task_kwargs": {"xml_file": __file__}}, f"Hopper-v5 does not accept --env.task_kwargs={{'xml_file': "
+                                              f"'{__file__}'}}: XML parse error "),
     ({"task_kwargs": {"ctrl_cost_weight": "x"}}, "Hopper-v5 does not accept --env.task_kwargs={'ctrl_cost_weight': "
                                                  "'x'}: "),  # fails at the first step, not when the env is made
-    ({"task_kwargs": {"render_mode": "rgb_array"}}, "--env.task_kwargs={'render_mode': 'rgb_array'}: render_mode is a "
-                                                    "rendering option of gym.make, not a task kwarg"),
+    ({"task_kwargs": {"render_mode": "rgb_array"}}, "--env.task_kwargs={'render_mode': 'rgb_array'}: render_mode is "
+                                                    "set by the env's own rendering, not a task kwarg"),
     ({"task_kwargs": {"max_episode_steps": 100}}, "--env.task_kwargs={'max_episode_steps': 100}: max_episode_steps is "
                                                   "gym.make's time limit, not a task kwarg (set --env.episode_length)"),
 ])
 def test_env_config_errors(overrides: dict, message: str):
     with pytest.raises(InputError) as raised:
         MujocoEnv(**overrides)
-    assert str(raised.value).startswith(message)
+    assert str(raised.value).startswith(message) and "\n" not in str(raised.value)  # MuJoCo's own are multi-line
 
 
 def test_the_input_error_is_found_through_chained_wrappers():

@@ -404,15 +404,22 @@ def test_lerobot_train_refuses_a_pseudo_export_it_cannot_push_before_it_trains(h
 
 
 @pytest.mark.slow
-def test_a_private_push_into_an_existing_public_repo_is_refused_before_any_upload(synthesized, hub, tmp_path):
-    repo_id = "user/public-already"
+def test_a_private_push_into_an_existing_public_repo_is_refused_before_any_work(pushed, synthesized, hub, tmp_path):
+    """synthesize --push-to-hub --private refuses before it samples, push before it uploads."""
+    repo_id, env = "user/public-already", hub_env(hub, tmp_path / "hf")
     stored = hub.repos[("dataset", repo_id)] = Repo("dataset", repo_id, private=False)
     head = stored.commit("main", {"README.md": b"mine"}, "initial commit").oid
-    result = run([BIN / "lerobot-sd2ail", "push", "--root", synthesized, "--repo-id", repo_id, "--private"],
-                 hub_env(hub, tmp_path / "hf"), check=False)
-    assert result.returncode == 2
-    assert error_line(result) == (f"error: --private: the dataset repo {repo_id} already exists and is public; nothing "
-                                  "was uploaded (make it private on the Hub first, or push without --private)")
+    problem = (f"the dataset repo {repo_id} exists and is public, and --private asks for a private one; nothing was "
+               "uploaded (make it private on the Hub first, or push without --private)")
+    root = tmp_path / "never"
+    result = run([BIN / "lerobot-sd2ail", "synthesize", f"--policy.path={pushed[0] / 'checkpoints' / 'last'}",
+                  "--num-samples", "20", "--repo-id", repo_id, "--root", root, "--push-to-hub", "--private"], env,
+                 check=False)
+    assert result.returncode == 2 and error_line(result) == f"error: --push-to-hub {repo_id}: {problem}"
+    assert not root.exists()
+    result = run([BIN / "lerobot-sd2ail", "push", "--root", synthesized, "--repo-id", repo_id, "--private"], env,
+                 check=False)
+    assert result.returncode == 2 and error_line(result) == f"error: push dataset {repo_id}: {problem}"
     assert stored.branches["main"] == head and not stored.private
 
 

@@ -172,7 +172,7 @@ def test_the_collector_steps_the_env_at_its_scale():
 def test_training_episodes_end_at_env_episode_length_on_the_task_lerobot_train_evaluates(hopper_demos, env_task,
                                                                                           limit):
     """--env.episode_length=30 cuts every training episode at 30 env steps (truncated, bootstrapped); an --env.task
-    other than the trained one leaves the task's own 1000 (ignore_terminations: no fall ends one either)."""
+    other than the trained one leaves the task's own 1000 (zero actions keep Hopper up past 65 steps)."""
     from types import SimpleNamespace
 
     from lerobot_sd2ail.context import TrainContext

@@ -91,7 +91,7 @@ def test_train_writes_checkpoints_with_buffers(trained: Path, hopper_demos: Path
     scalars = json.loads((last / "sd2ail_state" / "state.json").read_text())
     breaks = (state["agent.next_obs"][:-1] != state["agent.obs"][1:]).any(1).nonzero().flatten()
     assert scalars["env.episodes"] - 1 <= len(breaks) <= scalars["env.episodes"]
-    # --env.episode_length=20 ends the training episodes too: some at 20 steps, none later (the run's seed falls later)
+    # --env.episode_length=20 ends the training episodes too: some at 20 steps, none later (without it, some run longer)
     lengths = torch.diff(breaks, prepend=torch.tensor([-1]))
     assert lengths.max() == 20 and scalars["env.episode_length"] <= 20
 
@@ -395,9 +395,9 @@ def hopper_is_healthy(observations: np.ndarray) -> list[bool]:
 @pytest.mark.slow
 @pytest.mark.parametrize("tamper, message", [
     (lambda t: t.__setitem__("expert0.data", torch.cat([t["expert0.data"]] * 2)),
-     "the saved expert buffer 'expert0' ((120, 14)) holds other frames than the selected expert trajectory 0 ((60, "
-     "14)): resume with the checkpoint's --dataset.episodes / --policy.expert_episodes"),
-    (lambda t: t["expert0.data"][5].add_(0.5), "the saved expert buffer 'expert0' ((60, 14)) holds other frames"),
+     "the saved expert buffer 'expert0' holds 120 frames that are not the 60 of the selected expert trajectory 0: "
+     "resume with the checkpoint's --dataset.episodes / --policy.expert_episodes"),
+    (lambda t: t["expert0.data"][5].add_(0.5), "the saved expert buffer 'expert0' holds 60 frames that are not the 60"),
     (lambda t: t.pop("rng_state"), "does not fit this run (KeyError: 'rng_state')"),
 ])
 def test_resuming_from_a_mismatched_training_state_fails_clearly_and_keeps_it(trained: Path, tmp_path: Path, tamper,
