@@ -35,7 +35,7 @@ class TrainContext:
     batch_size: int
     num_workers: int
     train_cfg: Any  # lerobot TrainPipelineConfig (used for the signal-time checkpoint)
-    episode_length: int | None = None  # --env.episode_length (mujoco): the time limit of every episode, trained too
+    episode_length: int | None = None  # --env.episode_length: with --env.type=mujoco, the training episodes' too
 
     @property
     def resuming(self) -> bool:
@@ -68,7 +68,7 @@ def find_train_context() -> TrainContext | None:
         batch_size=cfg.batch_size,
         num_workers=cfg.num_workers,
         train_cfg=cfg,
-        episode_length=getattr(env, "episode_length", None) if env is not None and env.type == "mujoco" else None,
+        episode_length=getattr(env, "episode_length", None),
     )
 
 
