@@ -83,7 +83,7 @@ def export_pseudo_experts(policy: TrainedPolicy, root: Path, source: str, summar
     if data is None:
         logger.info("sd2ail: the pseudo-expert buffer is empty; nothing exported to %s", root)
         return None
-    repo_id = policy.config.pseudo_export_repo_id or f"local/{policy.config.env_task}-pseudo-experts"
+    repo_id = policy.config.pseudo_export_repo_id or f"local/{policy.config.env_task.replace('/', '.')}-pseudo-experts"
     provenance = {"generated_by": f"the pseudo-expert buffer of an SD2AIL run at lerobot-train step {summary['step']}",
                   "source": source, "step": summary["step"], "tau": summary.get("tau"),
                   "start": "N(0, I)" if policy.config.synthesis_start == "noise"

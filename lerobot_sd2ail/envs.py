@@ -218,10 +218,19 @@ def make_lerobot_env(
     return LeRobotMujocoWrapper(inner, task, render_every, render_width, render_height)
 
 
+def wrapper_id(task: str) -> str:
+    """The Gymnasium id of the LeRobot wrapper of `task`: `lerobot_sd2ail/<task>`, a namespaced task's namespace joined
+    to its name by a dot (a Gymnasium id holds one slash, and gym.make reads a colon as a module to import)."""
+    return f"{GYM_NAMESPACE}/{task.replace('/', '.')}"
+
+
 def register_task(task: str) -> str:
-    """Register `lerobot_sd2ail/<task>` with Gymnasium (idempotent) and return that id."""
+    """Register the LeRobot wrapper of `task` with Gymnasium (idempotent) and return its id."""
     spec = task_spec(task)
-    gym_id = f"{GYM_NAMESPACE}/{task}"
+    gym_id = wrapper_id(task)
+    if gym_id in gym.registry and (wrapped := gym.registry[gym_id].kwargs.get("task")) != task:
+        raise UnknownTaskError(f"tasks '{wrapped}' and '{task}' cannot both be used in one process: their LeRobot "
+                               f"wrappers would share the id {gym_id}")
     if gym_id not in gym.registry:
         gym.register(
             id=gym_id,
@@ -277,7 +286,7 @@ class MujocoEnv(EnvConfig):
 
     @property
     def gym_id(self) -> str:
-        return f"{GYM_NAMESPACE}/{self.task}"
+        return wrapper_id(self.task)
 
     @property
     def gym_kwargs(self) -> dict:

@@ -80,6 +80,20 @@ def test_task_kwargs_reach_the_env(include_cfrc_ext: bool, obs_dim: int):
         envs.close()
 
 
+def test_a_namespaced_task_gets_a_wrapper_and_a_name_clash_is_refused():
+    gym.register(id="sd2ailtest/Hop-v5", entry_point="gymnasium.envs.mujoco.hopper_v5:HopperEnv", max_episode_steps=9)
+    gym.register(id="sd2ailtest.Hop-v5", entry_point="gymnasium.envs.mujoco.hopper_v5:HopperEnv", max_episode_steps=9)
+    cfg = MujocoEnv(task="sd2ailtest/Hop-v5", render_every=0)
+    envs = make_env(cfg, n_envs=1)["mujoco"][0]
+    try:
+        obs, _ = envs.reset(seed=0)
+        assert obs["agent_pos"].shape == (1, 11) and envs.call("_max_episode_steps")[0] == 9
+    finally:
+        envs.close()
+    with pytest.raises(UnknownTaskError, match=r"tasks 'sd2ailtest/Hop-v5' and 'sd2ailtest.Hop-v5' cannot both be"):
+        MujocoEnv(task="sd2ailtest.Hop-v5")
+
+
 def test_unknown_task_is_a_clear_error():
     with pytest.raises(UnknownTaskError, match=r"unknown task 'Hopperr-v5': not a registered Gymnasium environment"):
         MujocoEnv(task="Hopperr-v5")
