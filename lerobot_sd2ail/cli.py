@@ -27,6 +27,7 @@ from lerobot_sd2ail.datasets import (
     MIN_EPISODE_FRAMES,
     ActionBoundsError,
     DatasetValidationError,
+    data_format,
     read_sd2ail_metadata,
 )
 from lerobot_sd2ail.envs import make_option_in
@@ -168,6 +169,11 @@ def _load_sd2ail(spec: str) -> tuple[Any, Path, str]:
             f"--policy.path {spec} is not a trained SD2AIL checkpoint with a diffusion discriminator "
             f"(type {config.type}, variant switches reward_source/discriminator_type/use_pseudo_experts)"
         )
+    spaces = data_format(config.env_task, config.env_task_kwargs)  # the task its samples are written for, up front
+    if (spaces.obs_dim, spaces.act_dim) != (config.obs_dim, config.action_dim):
+        raise CheckpointError(f"--policy.path {spec} was trained with observation.state dim {config.obs_dim} and "
+                              f"action dim {config.action_dim}, but its task {config.env_task} has "
+                              f"{spaces.obs_dim} and {spaces.act_dim}")
     policy = SD2AILPolicy.from_pretrained(local, config=config)
     return policy, local, source
 
@@ -210,7 +216,7 @@ def run_synthesize(args: argparse.Namespace) -> int:
     synthetic.write_pseudo_expert_dataset(data, args.repo_id, root, policy.config.env_task,
                                           policy.config.env_task_kwargs, provenance)
     print(f"wrote {len(data)} pseudo-experts of {policy.config.env_task} to {root}: {candidates} candidates scored, "
-          f"{passed} ({passed / candidates:.1%}) with D > tau = {tau:.4g}; {candidates / minutes:.0f} candidates/min, "
+          f"{passed} ({passed / candidates:.1%}) with D > tau = {tau:.6g}; {candidates / minutes:.0f} candidates/min, "
           f"{passed / minutes:.0f} admitted/min")
     if args.push_to_hub:
         try:
@@ -251,13 +257,14 @@ def _start_frames(args: argparse.Namespace, policy: Any, source: str,
 def _expert_dataset(args: argparse.Namespace, summary: dict, how: str) -> tuple[Path, list[int] | None]:
     """--expert-dataset and --expert-episodes (default all); without them the checkpoint's own expert data: its
     recorded repo id under $HF_LEROBOT_HOME (downloaded from the Hub if absent) and its recorded episodes."""
+    from lerobot_sd2ail.hub import HubError, dataset_root, download_dataset
+
     if args.expert_dataset is not None:
-        return args.expert_dataset, args.expert_episodes
+        return dataset_root(args.expert_dataset), args.expert_episodes
     expert = summary.get("expert") or {}
     repo_id = expert.get("repo_id")
     if not repo_id:
         raise InputError(f"{how}: pass --expert-dataset ROOT (the expert frames to noise), or --start noise")
-    from lerobot_sd2ail.hub import HubError, download_dataset
 
     try:
         root = download_dataset(repo_id)
@@ -279,8 +286,9 @@ def add_synthesize(subparsers: argparse._SubParsersAction) -> None:
                         "checkpoint's mean D of its real experts, recorded in sd2ail_summary.json)")
     parser.add_argument("--start", choices=("noise", "experts"), help="x_T of the reverse chains: N(0, I), or "
                         "expert frames noised to step T (default: the checkpoint's synthesis_start)")
-    parser.add_argument("--expert-dataset", type=Path, help="expert LeRobotDataset of the task, with --start experts "
-                        "(default: the checkpoint's own, $HF_LEROBOT_HOME/<its repo id>, downloaded if absent)")
+    parser.add_argument("--expert-dataset", help="expert LeRobotDataset of the task, a folder or a Hub dataset id, "
+                        "with --start experts (default: the checkpoint's own, $HF_LEROBOT_HOME/<its repo id>, "
+                        "downloaded if absent)")
     parser.add_argument("--expert-episodes", type=_non_negative_int, nargs="+",
                         help="its episodes to start from (default: all; the checkpoint's own with its own dataset)")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="torch seed of the sampling")

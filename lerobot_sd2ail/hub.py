@@ -332,6 +332,11 @@ def download_dataset(repo_id: str) -> Path:
     return root
 
 
+def dataset_root(spec: str) -> Path:
+    """The folder of a dataset given as a local folder or as a Hub dataset id (`download_dataset`)."""
+    return Path(spec) if Path(spec).is_dir() else download_dataset(spec)
+
+
 def load_pseudo_seed(policy: TrainedPolicy) -> synthetic.PseudoExperts | None:
     """The dataset of `--policy.pseudo_seed_dataset` (local folder or Hub id), validated against the policy's task.
 
@@ -340,7 +345,7 @@ def load_pseudo_seed(policy: TrainedPolicy) -> synthetic.PseudoExperts | None:
     spec = policy.config.pseudo_seed_dataset
     if spec is None:
         return None
-    root = Path(spec) if Path(spec).is_dir() else download_dataset(spec)
+    root = dataset_root(spec)
     data = synthetic.read_pseudo_expert_dataset(root, policy.config.env_task, policy.config.env_task_kwargs)
     data.generated_at_step = np.full(len(data), synthetic.UNKNOWN_STEP, dtype=np.int64)
     return data

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import json
 import os
 import sys
 from collections.abc import Callable
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_STATE, POLICY_PREPROCESSOR_DEFAULT_NAME
 from lerobot.utils.random_utils import set_seed
 from tqdm import tqdm
 
@@ -27,7 +28,9 @@ from lerobot_sd2ail.datasets import (
     out_of_bounds,
 )
 from lerobot_sd2ail.envs import TaskKwargs, make_task_env
+from lerobot_sd2ail.errors import CheckpointError
 from lerobot_sd2ail.hub import read_policy_config
+from lerobot_sd2ail.processor_sd2ail import make_sd2ail_pre_post_processors
 
 Policy = Callable[[np.ndarray], Any]  # observation -> action; an optional `reset()` runs before each episode
 
@@ -46,10 +49,15 @@ class LeRobotPolicy:
 
     def __init__(self, path: Path, task: str, task_kwargs: TaskKwargs | None, deterministic: bool):
         self.config = read_policy_config(path, path)
-        trained_on = getattr(self.config, "env_task", None)  # an sd2ail checkpoint names its task
+        trained_on = getattr(self.config, "env_task", None)  # an sd2ail checkpoint names its task and kwargs
         if trained_on is not None and trained_on != task:
             raise DatasetValidationError(f"policy {path} was trained on {trained_on}, not {task}: record with --task "
                                          f"{trained_on}")
+        trained_kwargs = dict(getattr(self.config, "env_task_kwargs", None) or {})
+        if trained_on is not None and trained_kwargs != dict(task_kwargs or {}):
+            raise DatasetValidationError(f"policy {path} was trained on {task} with task kwargs {trained_kwargs}, not "
+                                         f"{dict(task_kwargs or {})}: record with --task-kwargs "
+                                         f"'{json.dumps(trained_kwargs)}'")
         spaces = data_format(task, task_kwargs)
         obs_dim, act_dim = spaces.obs_dim, spaces.act_dim
         for features, key, dim in ((self.config.input_features, OBS_STATE, obs_dim),
@@ -59,10 +67,7 @@ class LeRobotPolicy:
                 raise DatasetValidationError(f"policy {path} has {key} of shape {shape} but {task} needs ({dim},)")
         self.policy = get_policy_class(self.config.type).from_pretrained(path, config=self.config)
         self.policy.eval()
-        device = {"device_processor": {"device": str(self.config.device)}}  # this machine's device, as in lerobot-eval
-        self.preprocessor, self.postprocessor = make_pre_post_processors(
-            self.config, pretrained_path=str(path), preprocessor_overrides=device
-        )
+        self.preprocessor, self.postprocessor = _processors(self.config, path)
         self.kwargs = _deterministic_kwargs(self.policy.select_action, deterministic, f"policy {path}")
 
     def reset(self) -> None:
@@ -73,6 +78,19 @@ class LeRobotPolicy:
         state = torch.from_numpy(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
         action = self.postprocessor(self.policy.select_action(self.preprocessor({OBS_STATE: state}), **self.kwargs))
         return action.squeeze(0).cpu().numpy()
+
+
+def _processors(config: Any, path: Path) -> tuple[Any, Any]:
+    """The checkpoint's saved pre- and postprocessor (on this machine's device, as in lerobot-eval). A folder
+    without them (a `save_pretrained` of the model alone) is refused, except for sd2ail, whose processors hold no
+    state (its normalisation lives in the weights) and are built from the config."""
+    if (path / f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json").is_file():
+        device = {"device_processor": {"device": str(config.device)}}
+        return make_pre_post_processors(config, pretrained_path=str(path), preprocessor_overrides=device)
+    if config.type != "sd2ail":
+        raise CheckpointError(f"policy {path} has no {POLICY_PREPROCESSOR_DEFAULT_NAME}.json: record from the "
+                              "pretrained_model folder of a lerobot-train checkpoint, which holds the processors")
+    return make_sd2ail_pre_post_processors(config)
 
 
 def load_policy(spec: str, task: str, task_kwargs: TaskKwargs | None = None, deterministic: bool = False) -> Policy:

@@ -104,8 +104,8 @@ def sample_checkpoint(
     N(0, I), or with `start_frames` (model space) from those frames, drawn uniformly, noised to the last step.
 
     Returns the first `num_samples` admitted samples, the number of candidates scored and how many of them had
-    D > tau (the last batch may pass more than are kept). Fails (nothing returned) after `max_candidates` (default
-    100 x num_samples) candidates.
+    D > tau (the last batch may pass more than are kept). Fails (nothing returned) once `max_candidates` (default
+    100 x num_samples) candidates are scored, the last batch cut to that limit.
     """
     disc = policy.discriminator
     limit = max_candidates or 100 * num_samples
@@ -114,16 +114,16 @@ def sample_checkpoint(
         while admitted < num_samples:
             if candidates >= limit:
                 raise DatasetValidationError(
-                    f"only {admitted} of {num_samples} samples had D > tau = {tau:.4g} after {candidates} candidates "
+                    f"only {admitted} of {num_samples} samples had D > tau = {tau:.6g} after {candidates} candidates "
                     f"({passed / candidates:.2%} admitted): lower --tau or raise --max-candidates"
                 )
-            syn = synthesize(disc, batch_size, None, tau, "noise" if start_frames is None else "experts",
-                             start_frames)
+            size = min(batch_size, limit - candidates)  # never more than `max_candidates` in all
+            syn = synthesize(disc, size, None, tau, "noise" if start_frames is None else "experts", start_frames)
             passing = syn.admitted.nonzero().squeeze(1)
             keep = passing[: num_samples - admitted]
             rows.append(syn.samples[keep])
             confidences.append(syn.confidence[keep])
-            candidates += batch_size
+            candidates += size
             passed += passing.numel()
             admitted += keep.numel()
             bar.update(keep.numel())

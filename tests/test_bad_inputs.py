@@ -65,6 +65,21 @@ def record(policy: str, *extra: str) -> callable:
     return lambda tmp: ["record", "--policy.path", policy, "--episodes", "1", *extra, *out(tmp)]
 
 
+def record_from_a_copy(source: Path, change: Callable[[Path], None]) -> Callable[[Path], list[str]]:
+    """record from a copy of the checkpoint folder `source` changed in place by `change`."""
+    def argv(tmp: Path) -> list[str]:
+        checkpoint = tmp / "checkpoint"
+        shutil.copytree(source, checkpoint)
+        change(checkpoint)
+        return record(str(checkpoint))(tmp)
+    return argv
+
+
+def with_task_kwargs(checkpoint: Path) -> None:
+    config = json.loads((checkpoint / "config.json").read_text())
+    (checkpoint / "config.json").write_text(json.dumps({**config, "env_task_kwargs": {"reset_noise_scale": 0.01}}))
+
+
 def synthesize(*extra: str) -> callable:
     return lambda tmp: ["synthesize", "--policy.path", str(EXPERTS / "hopper"), "--num-samples", "10", "--repo-id",
                         "test/synth", "--root", str(tmp / "out" / "ds"), *extra]
@@ -181,6 +196,9 @@ CLI_CASES = {
     "checkpoint of another task": (lambda tmp: [*record(str(EXPERTS / "halfcheetah"))(tmp), "--task", "Walker2d-v5"], 2,
                                    f"error: policy {EXPERTS / 'halfcheetah'} was trained on HalfCheetah-v5, not "
                                    "Walker2d-v5: record with --task HalfCheetah-v5"),
+    "checkpoint of other task kwargs": (record_from_a_copy(SD2AIL_HOPPER, with_task_kwargs), 2,
+                                        "was trained on Hopper-v5 with task kwargs {'reset_noise_scale': 0.01}, not "
+                                        "{}: record with --task-kwargs '{\"reset_noise_scale\": 0.01}'"),
     "nan action": (record(f"{__name__}:nan_policy"), 2,
                    "error: policy returned a non-finite action [nan, nan, nan] at episode 0 step 0"),
     "action 5.0": (record(f"{__name__}:strong_policy"), 2,

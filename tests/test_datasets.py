@@ -35,6 +35,7 @@ TASK = "Hopper-v5"
 REPO_ID = "test/hopper"
 MAX_STEPS = 80
 POLICY = f"{__name__}:tanh_policy"
+EXPERTS = Path(__file__).parent.parent / "data" / "experts"
 
 
 def tanh_policy(observation: np.ndarray) -> np.ndarray:
@@ -280,6 +281,30 @@ def test_record_from_a_lerobot_checkpoint(tmp_path: Path, capsys):
     np.testing.assert_array_equal(data["observation.state"], expected["obs"])
     np.testing.assert_array_equal(data["action"], expected["action"])
     assert read_sd2ail_metadata(tmp_path / "ds")["source"]["policy"] == str(checkpoint)
+
+
+def test_record_from_an_sd2ail_checkpoint_without_processor_files(tmp_path: Path, capsys):
+    """sd2ail's processors hold no state: a folder of config and weights alone records the same frames."""
+    bare = tmp_path / "bare"
+    shutil.copytree(EXPERTS / "hopper", bare, ignore=shutil.ignore_patterns("policy_*processor*"))
+    for name, checkpoint in (("full", EXPERTS / "hopper"), ("bare", bare)):
+        argv = ["record", "--policy.path", str(checkpoint), "--episodes", "1", "--max-steps", "20", "--deterministic"]
+        assert run_cli(argv + output_args(tmp_path / f"ds_{name}"), capsys)[0] == 0
+    full, from_bare = frames(tmp_path / "ds_full"), frames(tmp_path / "ds_bare")
+    for key in ("observation.state", "action"):
+        np.testing.assert_array_equal(from_bare[key], full[key])
+
+
+def test_record_refuses_another_checkpoint_without_processor_files(tmp_path: Path, capsys):
+    checkpoint = tiny_sac_checkpoint(tmp_path / "checkpoint")
+    for path in checkpoint.glob("policy_*processor*"):
+        path.unlink()
+    argv = ["record", "--policy.path", str(checkpoint), "--episodes", "1", "--max-steps", "10"]
+    code, err = run_cli(argv + output_args(tmp_path / "ds"), capsys)
+    assert code == 2 and err.strip().splitlines()[-1] == (
+        f"error: policy {checkpoint} has no policy_preprocessor.json: record from the pretrained_model folder of a "
+        "lerobot-train checkpoint, which holds the processors")
+    assert not (tmp_path / "ds").exists()
 
 
 def test_existing_output_folder_is_refused_untouched(tmp_path: Path, capsys):

@@ -264,8 +264,8 @@ def test_synthesize_from_a_local_checkpoint(pushed, synthesized, tmp_path, capsy
     source = json.loads((root / "meta" / "sd2ail.json").read_text())["source"]
     assert source == f"`{checkpoint / 'pretrained_model'}`"  # the path as given
     capsys.readouterr()
-    assert main([*argv, "--root", str(tmp_path / "none"), "--tau", "0.999999", "--max-candidates", "2048"]) == 2
-    assert "error: only 0 of 50 samples had D > tau = 1 after 2048 candidates" in capsys.readouterr().err
+    assert main([*argv, "--root", str(tmp_path / "none"), "--tau", "0.999999", "--max-candidates", "1500"]) == 2
+    assert "error: only 0 of 50 samples had D > tau = 0.999999 after 1500 candidates" in capsys.readouterr().err
     assert not (tmp_path / "none").exists()
 
 

@@ -113,12 +113,45 @@ def test_synthesize_writes_exactly_the_candidates_whose_d_beats_tau(hopper_demos
     tau = float(np.median(everything.confidence))
     out = synthesize("filtered", 10, tau)
     above = everything.confidence > tau
-    assert above.sum() == 32 and f"64 candidates scored, 32 (50.0%) with D > tau = {tau:.4g}" in out
+    assert above.sum() == 32 and f"64 candidates scored, 32 (50.0%) with D > tau = {tau:.6g}" in out
     kept = read_pseudo_expert_dataset(tmp_path / "filtered", "Hopper-v5")
     for field in ("observations", "actions", "confidence"):
         np.testing.assert_array_equal(getattr(kept, field), getattr(everything, field)[above][:10])
     recorded = json.loads((tmp_path / "filtered" / "meta" / "sd2ail.json").read_text())
     assert (recorded["frames"], recorded["candidates"], recorded["passed"]) == (10, 64, 32)
+
+
+@pytest.mark.parametrize("task, problem", [
+    ("Walker2d-v5", "--policy.path {path} was trained with observation.state dim 11 and action dim 3, but its task "
+                    "Walker2d-v5 has 17 and 6"),
+    ("Hopperr-v5", "unknown task 'Hopperr-v5': not a registered Gymnasium environment"),
+])
+def test_a_checkpoint_whose_task_cannot_take_its_samples_is_refused_before_sampling(hopper_demos, tmp_path, capsys,
+                                                                                     task: str, problem: str):
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    config = SD2AILConfig(device="cpu", disc_hidden_dim=32, actor_hidden_dims=[32], critic_hidden_dims=[32])
+    make_policy(config, ds_meta=meta).save_pretrained(tmp_path / "model")
+    saved = json.loads((tmp_path / "model" / "config.json").read_text())
+    (tmp_path / "model" / "config.json").write_text(json.dumps({**saved, "env_task": task}))
+    argv = ["synthesize", "--policy.path", str(tmp_path / "model"), "--num-samples", "10", "--tau", "1e-6",
+            "--repo-id", "local/s", "--root", str(tmp_path / "s")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1].startswith("error: " + problem.format(path=tmp_path / "model"))
+    assert "synthesize:" not in err and not (tmp_path / "s").exists()  # no candidate was sampled
+
+
+def test_synthesize_scores_no_more_candidates_than_max_candidates(hopper_demos, tmp_path, capsys):
+    meta = LeRobotDatasetMetadata(DEMO_REPO_ID, root=hopper_demos)
+    config = SD2AILConfig(device="cpu", disc_hidden_dim=32, actor_hidden_dims=[32], critic_hidden_dims=[32])
+    make_policy(config, ds_meta=meta).save_pretrained(tmp_path / "model")
+    argv = ["synthesize", "--policy.path", str(tmp_path / "model"), "--num-samples", "5", "--batch-size", "64",
+            "--max-candidates", "100", "--tau", "0.999999", "--repo-id", "local/s", "--root", str(tmp_path / "s")]
+    assert main(argv) == 2  # 64 + 36 candidates, not 2 x 64
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "error: only 0 of 5 samples had D > tau = 0.999999 after 100 candidates (0.00% admitted): lower --tau or "
+        "raise --max-candidates")
+    assert not (tmp_path / "s").exists()
 
 
 def test_sampled_pseudo_experts_keep_a_generating_step_past_float32s_integers(hopper_demos):
@@ -132,8 +165,8 @@ def test_sampled_pseudo_experts_keep_a_generating_step_past_float32s_integers(ho
 @pytest.mark.slow
 def test_without_expert_dataset_synthesize_starts_from_the_checkpoints_own_expert_data(tmp_path):
     """The bundled checkpoint records its expert data (local/hopper_expert, episode 0): found under $HF_LEROBOT_HOME,
-    its chains start from those frames, as with --expert-dataset and --expert-episodes given; absent (and the Hub
-    offline), a one-line error names it."""
+    its chains start from those frames, as with --expert-dataset (a folder, or that repo id) and --expert-episodes
+    given; absent (and the Hub offline), a one-line error names it."""
     import shutil
     import subprocess
     import sys
@@ -158,10 +191,15 @@ def test_without_expert_dataset_synthesize_starts_from_the_checkpoints_own_exper
     assert synthesize("own").returncode == 0
     given = synthesize("given", "--expert-dataset", str(bundled / "hopper_expert"), "--expert-episodes", "0")
     assert given.returncode == 0, given.stderr[-2000:]
+    by_id = synthesize("by_id", "--expert-dataset", "local/hopper_expert", "--expert-episodes", "0")
+    assert by_id.returncode == 0, by_id.stderr[-2000:]
     start = json.loads((tmp_path / "own" / "meta" / "sd2ail.json").read_text())["start"]
     assert start == f"1000 expert frames of {home / 'local' / 'hopper_expert'} (episodes [0]) noised to step T"
-    own, explicit = (read_pseudo_expert_dataset(tmp_path / name, "Hopper-v5") for name in ("own", "given"))
-    assert np.array_equal(own.observations, explicit.observations) and np.array_equal(own.actions, explicit.actions)
+    own = read_pseudo_expert_dataset(tmp_path / "own", "Hopper-v5")
+    for name in ("given", "by_id"):
+        explicit = read_pseudo_expert_dataset(tmp_path / name, "Hopper-v5")
+        assert np.array_equal(own.observations, explicit.observations)
+        assert np.array_equal(own.actions, explicit.actions)
 
 
 def test_synthesize_starts_where_the_checkpoint_was_trained_to_start(hopper_demos, tmp_path, capsys):
