@@ -230,7 +230,7 @@ class SD2AILConfig(PreTrainedConfig):
     cpu_float32_linear: str = "aten"
 
     # --- logging ---
-    log_freq: int = 1000  # console/wandb log of SD2AIL metrics every N updates (0: never)
+    log_freq: int = 1000  # console/wandb log of SD2AIL metrics every N lerobot-train steps with an update (0: never)
 
     # IDENTITY only: the observation normalisation and the action map live in the model (normalize_observations)
     normalization_mapping: dict[str, NormalizationMode] = field(

@@ -134,3 +134,22 @@ def warn_if_steps_changed(config: SD2AILConfig, context: TrainContext) -> None:
                        "run repeats neither --steps from the start; set %s to extend a run exactly", context.steps,
                        before, " and ".join(what for what, _ in follow), "follows" if len(follow) == 1 else "follow",
                        " and ".join(flag for _, flag in follow))
+
+
+def apply_changed_optimizer_settings(config: SD2AILConfig, parts: list[tuple[Any, str, str]]) -> None:
+    """On resume: lerobot-train's optimizer comes back with the checkpoint's learning rates and betas, whatever the
+    command line says. Each part whose lr or betas the command line changed gets the config's, with a warning naming
+    the option (`parts`: the model's `optim_parts`, in param-group order)."""
+    loop = internals.train_loop_locals()
+    optimizer = loop.get("optimizer") if loop else None
+    if optimizer is None or len(optimizer.param_groups) != len(parts):
+        return
+    for group, (_, lr, betas) in zip(optimizer.param_groups, parts, strict=True):
+        for key, field in (("lr", lr), ("betas", betas)):
+            now = getattr(config, field)
+            now = tuple(float(b) for b in now) if key == "betas" else float(now)
+            before = tuple(group[key]) if key == "betas" else group[key]
+            if before != now:
+                logger.warning("sd2ail: resuming with --policy.%s=%s, not the checkpoint's %s: the run goes on with %s",
+                               field, now, before, now)
+                group[key] = now

@@ -176,15 +176,17 @@ class SD2AILModel(PreTrainedPolicy):
     def reset(self) -> None:
         """Stateless between env steps."""
 
+    def optim_parts(self) -> list[tuple[list[Tensor], str, str]]:
+        """(parameters, lr field, betas field) of each optimised part, in param-group order."""
+        parts = [(list(self.sac.critic.parameters()), "critic_lr", "sac_betas"),
+                 (list(self.sac.actor.parameters()), "actor_lr", "sac_betas"),
+                 ([self.sac.log_alpha], "temperature_lr", "sac_betas")]
+        if self.discriminator is not None:
+            parts.insert(0, (list(self.discriminator.parameters()), "disc_lr", "disc_betas"))
+        return parts
+
     def get_optim_params(self) -> list[dict]:
         """One param group per part, each with its own lr and betas (lerobot-train builds a single Adam)."""
         cfg = self.config
-        groups = [
-            {"params": list(self.sac.critic.parameters()), "lr": cfg.critic_lr, "betas": cfg.sac_betas},
-            {"params": list(self.sac.actor.parameters()), "lr": cfg.actor_lr, "betas": cfg.sac_betas},
-            {"params": [self.sac.log_alpha], "lr": cfg.temperature_lr, "betas": cfg.sac_betas},
-        ]
-        if self.discriminator is not None:
-            disc = {"params": list(self.discriminator.parameters()), "lr": cfg.disc_lr, "betas": cfg.disc_betas}
-            groups.insert(0, disc)
-        return groups
+        return [{"params": params, "lr": getattr(cfg, lr), "betas": getattr(cfg, betas)}
+                for params, lr, betas in self.optim_parts()]

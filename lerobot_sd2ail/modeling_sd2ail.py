@@ -19,7 +19,13 @@ from torch import Tensor
 from lerobot_sd2ail import internals
 from lerobot_sd2ail.checkpoint_extras import write_checkpoint_extras
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
-from lerobot_sd2ail.context import TrainContext, find_train_context, resolve_task, warn_if_steps_changed
+from lerobot_sd2ail.context import (
+    TrainContext,
+    apply_changed_optimizer_settings,
+    find_train_context,
+    resolve_task,
+    warn_if_steps_changed,
+)
 from lerobot_sd2ail.datasets import ExpertArrays, load_expert_arrays
 from lerobot_sd2ail.hub import check_can_push, hub_errors, load_pseudo_seed, push_pseudo_export
 from lerobot_sd2ail.learner import Learner
@@ -111,6 +117,7 @@ class SD2AILPolicy(SD2AILModel):
         apply_training_settings(cfg.torch_threads, cfg.tune_allocator)
         if self._resuming:
             warn_if_steps_changed(cfg, ctx)
+            apply_changed_optimizer_settings(cfg, self.optim_parts())
         self._compile(ctx.steps if ctx else 0)
         arrays, self._experts = self._experts if self._experts is not None else self._load_experts(), None
         if cfg.normalize_observations and not self._resuming:

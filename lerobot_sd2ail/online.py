@@ -119,7 +119,8 @@ class OnlineRun:
         self, config: SD2AILConfig, metrics: dict[str, Tensor | float], rewards: tuple[Tensor, Tensor] | None,
         normalize_obs: Callable[[Tensor], Tensor],
     ) -> dict[str, float]:
-        """Add run counters to the update's metrics; every `log_freq` updates add the analysis metrics, print a line.
+        """Add run counters to the update's metrics; on log steps (an update at a lerobot-train step that is a multiple
+        of `log_freq`, so lerobot's own log steps with the same --log_freq) add the analysis metrics, print a line.
 
         The tensor metrics become host floats on the CPU and, elsewhere, on log steps only: between them a GPU run
         returns just the counters, so these metrics add no host sync (lerobot's update_policy still reads the loss
@@ -127,7 +128,7 @@ class OnlineRun:
         reward_env_corr.
         """
         freq, device = config.log_freq, self.experts.buffers[0].data.device
-        log_step = bool(freq and self.updates and self.updates % freq == 0 and
+        log_step = bool(freq and self.lerobot_steps(config.env_steps_per_update) % freq == 0 and
                         (self.did_update or config.behavior_cloning))
         if log_step or device.type == "cpu":
             metrics = {k: float(v) for k, v in metrics.items()}

@@ -65,7 +65,9 @@ def check_dataset_selection(train_cfg: Any) -> None:
 
 
 def check_env_fits(config: PreTrainedConfig, state: dict[str, Tensor], model_file: str) -> None:
-    """The env the checkpoint is loaded for (lerobot-eval's --env, else the config's features) has its dims."""
+    """The env the checkpoint is loaded for (lerobot-eval's --env, else the config's features) has its dims and is
+    its task (another task of the same dims, e.g. Walker2d-v5 and HalfCheetah-v5, would run and mean nothing; other
+    task kwargs are allowed: evaluating on the standard env is common)."""
     if "obs_mean" not in state or "action_low" not in state:
         return
     trained = (state["obs_mean"].shape[0], state["action_low"].shape[0])
@@ -77,3 +79,7 @@ def check_env_fits(config: PreTrainedConfig, state: dict[str, Tensor], model_fil
             f"{config.env_task} (observation.state dim {trained[0]}, action dim {trained[1]}), {task} has "
             f"observation.state dim {env[1]}, action dim {env[2]}; evaluate it on --env.task={config.env_task}"
         )
+    mujoco = getattr(internals.caller_env_config(), "type", None) == "mujoco"  # other env types name tasks their way
+    if mujoco and env[0] is not None and config.env_task is not None and env[0] != config.env_task:
+        raise CheckpointError(f"the env {env[0]} is not the task of the sd2ail checkpoint {Path(model_file).parent}, "
+                              f"which was trained on {config.env_task}; evaluate it on --env.task={config.env_task}")

@@ -121,7 +121,9 @@ def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos
         run = policy.online_run
         if run.replay.sample is not seen.setdefault("replay_spy", spy("replay", run.replay.sample)):
             run.replay.sample = seen["replay_spy"]  # the run exists from the first update: spied from the next on
-        is_log_step = run.did_update and run.updates % 5 == 0
+        step = len(steps) + 1  # lerobot-train's step after this call, which it logs at when step % log_freq == 0
+        steps.append(step)
+        is_log_step = step >= 20 and step % 5 == 0  # updates from the 20th env step (the end of the 20-step warm-up)
         assert ("reward_env_corr" in metrics) == is_log_step and ("fd_random_real" in metrics) == is_log_step
         if not is_log_step or "replay" not in seen:
             return
@@ -143,6 +145,7 @@ def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos
 
     checked: list[float] = []
     seen: dict = {}
+    steps: list[int] = []
     policy = make_policy_for(hopper_demos)
     policy.sac.critic_loss = spy("critic", policy.sac.critic_loss)
     train(policy, 40, check)

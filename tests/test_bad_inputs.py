@@ -353,6 +353,10 @@ EVAL_CASES = {
                            "checkpoint was trained on Walker2d-v5 (observation.state dim 17, action dim 6), the env "
                            "Hopper-v5 has observation.state dim 11, action dim 3; evaluate it on "
                            "--env.task=Walker2d-v5"),
+    "task of the same dims": (lambda tmp: [f"--policy.path={EXPERTS / 'walker2d'}", "--env.task=HalfCheetah-v5"],
+                              f"the env HalfCheetah-v5 is not the task of the sd2ail checkpoint "
+                              f"{EXPERTS / 'walker2d'}, which was trained on Walker2d-v5; evaluate it on "
+                              "--env.task=Walker2d-v5"),
     "saved diffusion_steps -3": (lambda tmp: [f"--policy.path={saved_config_with(tmp, diffusion_steps=-3)}",
                                               "--env.task=Hopper-v5"],
                                  "diffusion_steps must be an integer >= 1, got -3"),

@@ -36,7 +36,8 @@ def assert_same_run_state(a: Path, b: Path, atol: float = 0.0) -> None:
 def test_resume_is_exact(hopper_demos, tmp_path: Path):
     """A run resumed from its checkpoint at n of 2n steps == the uninterrupted run (weights, actor average, buffers,
     RNG streams), with eta's horizon following --steps (the default); extending a run to other --steps warns that it
-    does not. The actor average changes nothing else of a run: without it, the same weights and buffers."""
+    does not, and a learning rate changed on the command line takes over from the checkpoint's (lerobot-train puts the
+    saved one back). The actor average changes nothing else of a run: without it, the same weights and buffers."""
     defaults = [a for a in TINY if not a.startswith("--policy.eta_anneal_steps=")]
     common = [*defaults, *data_args(hopper_demos, "[0,2]"), "--save_freq=60", "--policy.actor_ema_tau=0.05"]
     straight, resumed, extended = tmp_path / "straight", tmp_path / "resumed", tmp_path / "extended"
@@ -59,9 +60,12 @@ def test_resume_is_exact(hopper_demos, tmp_path: Path):
     assert json.loads((resumed / "checkpoints/000120/sd2ail_state/state.json").read_text())["env.steps"] == 120
     train([*common, "--steps=60", f"--output_dir={extended}"])
     config = extended / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    log = train([f"--config_path={config}", "--resume=true", "--steps=120"])
+    log = train([f"--config_path={config}", "--resume=true", "--steps=120", "--policy.actor_lr=0.002"])
     assert ("resuming with --steps=120, not the checkpoint's 60: eta's anneal horizon follows --steps from here"
             in log.stdout + log.stderr)
+    assert "resuming with --policy.actor_lr=0.002, not the checkpoint's 0.0003" in log.stdout + log.stderr
+    groups = json.loads((extended / "checkpoints/000120/training_state/optimizer_param_groups.json").read_text())
+    assert [g["lr"] for g in groups] == [3e-5, 3e-4, 0.002, 3e-4]  # discriminator, critic, actor, temperature
 
 
 @pytest.mark.slow
