@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import torch
 from huggingface_hub.errors import HFValidationError
@@ -244,6 +245,7 @@ class SD2AILConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        self._push_follows_repo_id = self.push_to_hub is None  # not a field: config.json saves it unset again
         if self.push_to_hub is None:
             self.push_to_hub = self.repo_id is not None
         if self.reward_source not in REWARD_SOURCES:
@@ -339,6 +341,17 @@ class SD2AILConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """config.json; a push_to_hub that followed repo_id is saved unset, so that a --policy.repo_id given when
+        fine-tuning from the checkpoint pushes, as on a fresh run."""
+        if not getattr(self, "_push_follows_repo_id", False):
+            return super()._save_pretrained(save_directory)
+        resolved, self.push_to_hub = self.push_to_hub, None
+        try:
+            super()._save_pretrained(save_directory)
+        finally:
+            self.push_to_hub = resolved
 
     def get_optimizer_preset(self) -> FusedAdamConfig:
         """One Adam; each part (discriminator, critic, actor, temperature) is a param group with its own lr/betas.

@@ -1,8 +1,10 @@
 """Every validation error of SD2AILConfig and MujocoEnv, and the values at the edge of each range that are accepted."""
 
+import json
 import math
 
 import pytest
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
@@ -185,3 +187,17 @@ def test_the_cli_prints_any_plugin_error_as_one_line_with_its_exit_status(error,
     assert cli.main(["push", "--root", "nowhere", "--repo-id", "user/x"]) == code
     assert capsys.readouterr().err == f"error: {error}\n"
     assert isinstance(error, SD2AILError) and plugin_error_in_chain(RuntimeError("wrapped")) is None
+
+
+@pytest.mark.parametrize("push_to_hub, saved, pushes", [(None, None, True), (False, False, False)])
+def test_a_saved_push_to_hub_that_followed_repo_id_follows_a_new_repo_id(tmp_path, push_to_hub, saved, pushes):
+    """Without a repo id push_to_hub resolves to false; saved unset, fine-tuning with --policy.repo_id pushes (an
+    explicit false stays false)."""
+    config = SD2AILConfig(device="cpu", push_to_hub=push_to_hub)
+    assert config.push_to_hub is False
+    config.save_pretrained(tmp_path)
+    assert json.loads((tmp_path / "config.json").read_text())["push_to_hub"] is saved
+    assert config.push_to_hub is False  # saving leaves the live config as it was
+    again = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--repo_id=me/hopper-finetuned"])
+    assert again.push_to_hub is pushes
+    assert PreTrainedConfig.from_pretrained(tmp_path).push_to_hub is False
