@@ -33,9 +33,11 @@ def _evaluation_text(policy: TrainedPolicy) -> str:
     returns = [r for task in info.get("per_task", []) for r in task["metrics"]["sum_rewards"]]
     step = cfg.steps // cfg.eval_freq * cfg.eval_freq
     seed = "unseeded" if cfg.seed is None else f"episode i reset with seed {cfg.seed} + i"
+    length = getattr(cfg.env, "episode_length", None)
+    limit = "its own time limit" if length is None else f"episodes of at most {length} steps (--env.episode_length)"
     return (f"Average return **{sum(returns) / len(returns):.2f}** over {synthetic.plural(len(returns), 'episode')} "
             f"(per episode: {', '.join(f'{r:.1f}' for r in returns)}). Protocol: lerobot-train's evaluation at step "
-            f"{step} on `{cfg.env.task}` with its own time limit, {actions}, {seed}.")
+            f"{step} on `{cfg.env.task}` with {limit}, {actions}, {seed}.")
 
 
 def render_model_card(policy: TrainedPolicy, dataset_repo_id: str | None, license: str | None,
@@ -52,8 +54,10 @@ def render_model_card(policy: TrainedPolicy, dataset_repo_id: str | None, licens
     steps = "unknown (not saved by lerobot-train)"
     if "step" in summary:
         total = f" of {ctx.steps}" if ctx is not None else ""
-        steps = (f"{summary['step']}{total} lerobot-train steps: {summary['env_steps']} env steps, "
-                 f"{summary['updates']} SD2AIL updates after {cfg.warmup_steps} random warm-up steps")
+        steps = f"{summary['step']}{total} lerobot-train steps: "
+        steps += (f"{summary['updates']} behaviour-cloning updates on the expert frames (no env steps)"
+                  if cfg.behavior_cloning else f"{summary['env_steps']} env steps, {summary['updates']} SD2AIL "
+                  f"updates after {cfg.warmup_steps} random warm-up steps")
     pseudo = "not used by this variant"
     if cfg.uses_pseudo_experts and "pseudo_buffer" in summary:
         pseudo = f"{summary['pseudo_buffer']} samples (capacity {cfg.pseudo_buffer_capacity})"

@@ -28,6 +28,14 @@ PSEUDO_SAMPLE = 10_000  # fd_pseudo_real uses the most recently admitted pseudo-
 NN_SAMPLE = 2_000  # nn_pseudo_real: that many recent pseudo-experts against at most that many real frames
 
 
+def spread_rows(x: Tensor, k: int) -> Tensor:
+    """At most `k` rows of `x`, evenly spaced from its first to its last (all of them if it has no more than k): a
+    sample of every trajectory of a batch laid out trajectory by trajectory."""
+    if x.shape[0] <= k:
+        return x
+    return x[torch.linspace(0, x.shape[0] - 1, k, device=x.device).round().long()]
+
+
 class TrainingAnalysis:
     """Analysis metrics of a training run, computed on log steps only; the real-expert statistics are cached.
 
@@ -67,7 +75,7 @@ class TrainingAnalysis:
             recent = (pseudo.pos - 1 - torch.arange(min(len(pseudo), PSEUDO_SAMPLE))) % pseudo.capacity
             rows = pseudo.data[recent]
             out["fd_pseudo_real"] = measured(lambda: frechet_distance_gaussians(*gaussian_stats(rows), *real))
-            frames = torch.cat([b.data[: b.count] for b in experts.buffers])[:NN_SAMPLE]
+            frames = spread_rows(torch.cat([b.data[: b.count] for b in experts.buffers]), NN_SAMPLE)
             out["nn_pseudo_real"] = measured(lambda: nearest_neighbour_ratio(rows[:NN_SAMPLE], frames))
         if real is not None and self._fd_random is None and replay is not None:
             warmup = warmup_steps

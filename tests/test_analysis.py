@@ -12,7 +12,7 @@ from lerobot.policies.factory import make_policy
 from lerobot_sd2ail import analysis
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.run_metrics import NN_SAMPLE, TrainingAnalysis
+from lerobot_sd2ail.run_metrics import NN_SAMPLE, TrainingAnalysis, spread_rows
 
 RNG = np.random.default_rng(0)
 
@@ -84,6 +84,15 @@ def test_paper_and_final_protocols_by_hand():
     assert analysis.fraction(15.0, 30.0) == 0.5 and np.isnan(analysis.fraction(1.0, 0.0))
 
 
+def test_the_nearest_neighbour_reference_spans_every_trajectory():
+    """4 trajectories of 1000 frames, 2000 reference rows: every second frame, the last trajectory's included."""
+    frames = torch.arange(4000.0)[:, None]  # row i holds i
+    rows = spread_rows(frames, 2000)[:, 0].long()
+    assert rows[0] == 0 and rows[-1] == 3999 and set(torch.diff(rows).tolist()) <= {1, 2, 3}
+    assert torch.bincount(rows // 1000).tolist() == [500, 500, 500, 500]
+    assert torch.equal(spread_rows(frames[:700], 2000), frames[:700])
+
+
 # ------------------------------------------------------------------------------------------------ training metrics
 def make_policy_for(demos: Path, **overrides) -> SD2AILPolicy:
     """A small in-process policy (log every 5 updates) on the recorded Hopper demos."""
@@ -139,7 +148,7 @@ def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos
         if len(run.pseudo) >= 2:  # fewer than PSEUDO_SAMPLE: the whole buffer, newest first
             newest = run.pseudo.data[: len(run.pseudo)].flip(0)
             assert metrics["fd_pseudo_real"] == pytest.approx(analysis.frechet_distance(newest, real))
-            nn = analysis.nearest_neighbour_ratio(newest[:NN_SAMPLE], real[:NN_SAMPLE])
+            nn = analysis.nearest_neighbour_ratio(newest[:NN_SAMPLE], spread_rows(real, NN_SAMPLE))
             assert metrics["nn_pseudo_real"] == pytest.approx(nn)
             checked.append(metrics["fd_pseudo_real"])
 

@@ -413,3 +413,29 @@ def test_the_exported_pseudo_buffer_is_oldest_first_after_its_ring_wraps(hopper_
     for slot, row in ((pseudo.pos, 0), (pseudo.pos - 1, -1)):  # the oldest surviving row first, the newest last
         obs = pseudo.data[slot, :11] * policy.obs_std + policy.obs_mean  # in the env's units
         assert np.allclose(contents.observations[row], obs.numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("bc, episode_length", [(True, None), (False, 20)])
+def test_the_model_card_says_what_ran_and_how_it_was_evaluated(hopper_demos, bc: bool, episode_length: int | None):
+    """A BC run has no env steps and no warm-up; an evaluation under --env.episode_length says its limit."""
+    from types import SimpleNamespace
+
+    from lerobot_sd2ail.context import TrainContext
+    from lerobot_sd2ail.model_card import render_model_card
+
+    policy = make(hopper_demos, behavior_cloning=bc)
+    train_steps(policy, 25)
+    env = SimpleNamespace(task="Hopper-v5", episode_length=episode_length)
+    policy.train_context = TrainContext(25, 3, None, "mujoco", "Hopper-v5", {}, None, 1, 0,
+                                        SimpleNamespace(steps=25, eval_freq=25, seed=3, env=env), episode_length)
+    eval_info = {"overall": {}, "per_task": [{"metrics": {"sum_rewards": [10.0, 30.0]}}]}  # noqa: F841 (read up the stack, as lerobot-train's local)
+    card = str(render_model_card(policy, DEMO_REPO_ID, None, None))
+    run = policy.online_run
+    if bc:
+        assert f"25 of 25 lerobot-train steps: {run.updates} behaviour-cloning updates on the expert frames" in card
+        assert "warm-up" not in card and "with its own time limit" in card
+    else:
+        steps = f"25 of 25 lerobot-train steps: {run.collector.env_steps} env steps, {run.updates} SD2AIL updates"
+        assert steps in card
+        assert "with episodes of at most 20 steps (--env.episode_length)" in card
+    assert "Average return **20.00** over 2 episodes (per episode: 10.0, 30.0)" in card
