@@ -256,7 +256,8 @@ class Bench:
             launches = [*self.record(run).get("launches", []), {"state": state, "at": now, "machine": machine()}]
             self._write_record(run, **fields, status="started", launches=launches)
             with (folder / LOG_FILE).open("a") as log:
-                log.write(f"=== bench {state} {now}: {shlex.join(argv)}\n")
+                start = "\n" if log.tell() and not _ends_with_newline(folder / LOG_FILE) else ""  # a killed run's bar
+                log.write(f"{start}=== bench {state} {now}: {shlex.join(argv)}\n")
                 log.flush()
                 env = {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", **os.environ}
                 proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
@@ -331,6 +332,12 @@ class Bench:
                 signal.signal(sig, handler)
         if errors:
             raise errors[0]
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
 
 
 def attempt(record: dict) -> dict:

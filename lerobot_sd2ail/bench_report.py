@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import importlib.util
 import json
 import math
+import os
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,9 +17,10 @@ import numpy as np
 from lerobot_sd2ail import analysis
 from lerobot_sd2ail.atomic_files import write_atomic
 from lerobot_sd2ail.bench import LOG_FILE, Bench, Run, portable, relative
-from lerobot_sd2ail.bench_inputs import RESULTS_FILE, TASKS, BenchError
+from lerobot_sd2ail.bench_inputs import RESULTS_FILE, TASKS, BenchError, load_archive
 
 TABLE = "table.md"
+REPORT_LOCK = ".report.lock"  # held while results.json is read and written
 ANALYSIS_KEYS = ("fd_pseudo_real", "fd_random_real", "reward_env_corr",  # the paper's analyses
                  "d_real", "d_agent", "d_pseudo", "tau", "pseudo_admission_rate")  # discriminator diagnostics
 
@@ -25,7 +28,7 @@ _EVAL = re.compile(r"Eval policy at step (\d+)")
 _EPISODES = re.compile(r"Suite per_task aggregated: .*?'sum_rewards': \[([^\]]*)\]")
 _OVERALL = re.compile(r"Suite overall aggregated: \{'avg_sum_reward': ([^,]+),.*?'n_episodes': (\d+)")
 _METRICS = re.compile(r"(?:^|\s)sd2ail ((?:\w+=\S+ ?)+)")
-_FRESH = re.compile(r"^=== bench fresh ", re.MULTILINE)
+_FRESH = re.compile(r"=== bench fresh ")  # anywhere: a killed run's log can end inside a progress-bar line
 
 
 def _finite(value: float | None) -> float | None:
@@ -318,12 +321,20 @@ def plot_discriminator(out: Path, title: str, task: str, n: int, by_label: dict[
 
 
 def write_report(bench: Bench) -> list[Path]:
-    """Write results.json, table.md and the PNGs into the bench's output folder; return their paths."""
+    """Write results.json, table.md and the PNGs into the bench's output folder; return their paths. Another bench on
+    the same folder may have written results.json since this one was planned: it is read again, under a lock, so the
+    records of its runs stay."""
     bench.out.mkdir(parents=True, exist_ok=True)
-    results = collect(bench)
     paths = [bench.out / RESULTS_FILE, bench.out / TABLE]
-    write_atomic(paths[0], json.dumps(results, indent=1, allow_nan=False) + "\n")
-    write_atomic(paths[1], markdown_table(results))
+    lock = os.open(bench.out / REPORT_LOCK, os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        bench.archive = load_archive(bench.out, bench.experts)
+        results = collect(bench)
+        write_atomic(paths[0], json.dumps(results, indent=1, allow_nan=False) + "\n")
+        write_atomic(paths[1], markdown_table(results))
+    finally:
+        os.close(lock)
     groups: dict[tuple[str, int], list[dict]] = {}
     for r in results["runs"]:
         groups.setdefault((r["task"], r["trajectories"]), []).append(r)

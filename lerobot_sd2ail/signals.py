@@ -20,8 +20,9 @@ logger = logging.getLogger(__name__)
 class SignalCheckpointer:
     """On SIGINT/SIGTERM, finish the current update, write a full lerobot-train checkpoint, then exit.
 
-    `release()` after the last update gives the signals back, so lerobot-train's final save, eval and Hub push can be
-    stopped as usual."""
+    After the last update (`release()`) lerobot-train saves its final checkpoint, evaluates and pushes: a first signal
+    there lets it finish (stopped there, the run would resume with no step left and its final evaluation lost), and
+    gives the signals back, so a second one stops it as usual."""
 
     def __init__(self, context: TrainContext):
         self.context = context
@@ -32,11 +33,19 @@ class SignalCheckpointer:
         self.requested = signum
 
     def release(self) -> None:
-        """Restore the handlers found at start (a signal noted during the last update: the run finishes)."""
+        """After the last update: a signal noted during it, or the next one, lets the run finish; then the handlers
+        found at start are back."""
+        if self.requested is not None:
+            self._finishing(self.requested, None)
+            return
+        for sig in self.previous:
+            signal.signal(sig, self._finishing)
+
+    def _finishing(self, signum: int, _frame) -> None:
         for sig, handler in self.previous.items():
             signal.signal(sig, handler)
-        if self.requested is not None:
-            logger.warning("signal %s during the last update: finishing the run; signal again to stop", self.requested)
+        logger.warning("signal %s after the last update: finishing the run (final checkpoint, evaluation, Hub push); "
+                       "signal again to stop", signum)
 
     def checkpoint_if_requested(self, policy: torch.nn.Module) -> None:
         """Called at the start of an update, when the previous one is complete."""

@@ -18,7 +18,7 @@ from packaging.version import Version
 from lerobot_sd2ail import analysis
 from lerobot_sd2ail.atomic_files import write_atomic
 from lerobot_sd2ail.bench import RESUME_CONFIG, TRAIN_DIR, Bench, BenchError, machine, plan, portable
-from lerobot_sd2ail.bench_report import summarise
+from lerobot_sd2ail.bench_report import split_attempts, summarise
 from lerobot_sd2ail.cli import build_parser, main
 
 
@@ -319,3 +319,25 @@ def test_nearest_neighbour_ratio_separates_copies_from_fresh_samples():
     fresh = torch.randn(200, 4)
     assert analysis.nearest_neighbour_ratio(copies, reference) < 0.01
     assert 0.7 < analysis.nearest_neighbour_ratio(fresh, reference) < 1.5
+
+
+def test_a_fresh_start_after_a_killed_run_is_a_new_attempt_even_glued_to_its_progress_bar():
+    """A run killed outright leaves its log inside a progress-bar line (no newline): the bench's next header follows
+    it on that line, and still starts a new attempt."""
+    first = "=== bench fresh 1: lerobot-train\nEval policy at step 50\nTraining:  68%|######8   | 102/150\r"
+    second = "=== bench fresh 2: lerobot-train\nEval policy at step 50\n"
+    resume = "=== bench resume 3: lerobot-train --resume=true\n"
+    assert split_attempts(first + second + resume) == [first, second + resume]
+
+
+def test_a_report_keeps_the_records_another_bench_on_the_same_folder_wrote_meanwhile(hopper_demos, tmp_path):
+    from lerobot_sd2ail.bench_report import write_report
+
+    out = tmp_path / "out"
+    argv = bench_argv(out, hopper_demos)
+    seed1 = planned(argv, seeds="1")  # planned before the other bench's report exists
+    assert main([*argv[: argv.index("--")], "--report-only", *argv[argv.index("--") :]]) == 0  # seed 0's records
+    write_report(seed1)
+    keys = [r["key"] for r in json.loads((out / "results.json").read_text())["runs"]]
+    assert sorted(keys) == sorted(run_dir(Path(), v).relative_to("runs").as_posix().replace("seed0", s)
+                                  for v in VARIANTS for s in ("seed0", "seed1"))

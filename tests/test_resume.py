@@ -105,8 +105,9 @@ def test_a_checkpoint_is_complete_only_with_a_readable_step_that_last_names(tmp_
     assert is_complete_checkpoint(checkpoint, 5) is complete
 
 
-def test_signals_are_given_back_after_the_last_update():
-    """lerobot-train's final save, eval and Hub push come after the last update: Ctrl-C / SIGTERM must work there."""
+def test_after_the_last_update_a_first_signal_lets_the_run_finish_and_a_second_stops_it():
+    """lerobot-train's final save, eval and Hub push come after the last update: a first Ctrl-C / SIGTERM there lets
+    them finish (the final evaluation would otherwise be lost for good), then the handlers are given back."""
     from types import SimpleNamespace
 
     from lerobot_sd2ail.context import TrainContext
@@ -123,6 +124,14 @@ def test_signals_are_given_back_after_the_last_update():
         checkpointer = SignalCheckpointer(context)
         assert all(signal.getsignal(sig) == checkpointer._request for sig in handlers)
         checkpointer.release()
+        assert all(signal.getsignal(sig) == checkpointer._finishing for sig in handlers)
+        signal.raise_signal(signal.SIGTERM)  # the first: noted, the run goes on
+        assert all(signal.getsignal(sig) is mine for sig in handlers)
+        with pytest.raises(AssertionError, match="not called"):  # the second reaches the handler found at start
+            signal.raise_signal(signal.SIGINT)
+        again = SignalCheckpointer(context)  # a signal during the last update: finishing, handlers given back
+        again._request(signal.SIGINT, None)
+        again.release()
         assert all(signal.getsignal(sig) is mine for sig in handlers)
     finally:
         for sig, handler in handlers.items():
