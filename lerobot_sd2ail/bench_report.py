@@ -66,7 +66,8 @@ def parse_log(text: str) -> tuple[list[dict], list[dict]]:
 
     Evaluations: {"step", "return" (lerobot's avg_sum_reward), "n_episodes", "episode_returns"} from lerobot-train's
     "Eval policy at step N" / "Suite ... aggregated" lines; metrics: {"env_steps", every numeric key} of the
-    policy's `sd2ail k=v` lines (the analysis keys, the losses, alpha, eta, ...).
+    policy's `sd2ail k=v` lines (the analysis keys, the losses, alpha, eta, ...), or {"updates", ...} for the BC row,
+    which steps no env.
     """
     evals: dict[int, dict] = {}
     metrics: dict[int, dict] = {}
@@ -82,9 +83,10 @@ def parse_log(text: str) -> tuple[list[dict], list[dict]]:
             step = None
         elif m := _METRICS.search(line):
             values = dict(pair.split("=", 1) for pair in m.group(1).split())
-            if "env_steps" in values:
-                env_steps = int(float(values.pop("env_steps")))
-                metrics[env_steps] = {"env_steps": env_steps, **_numbers(values)}
+            clock = "env_steps" if "env_steps" in values else "updates" if "updates" in values else None
+            if clock is not None:
+                at = int(float(values.pop(clock)))
+                metrics[at] = {clock: at, **_numbers(values)}
     return [evals[s] for s in sorted(evals)], [metrics[s] for s in sorted(metrics)]
 
 
@@ -100,7 +102,7 @@ def _attempt_data(text: str) -> tuple[list[dict], list[dict]]:
     evals, metrics = parse_log(text)
     evals = [{**e, "return": _finite(e["return"]), "episode_returns": [_finite(r) for r in e["episode_returns"]]}
              for e in evals]
-    return evals, [{k: _finite(v) if k != "env_steps" else v for k, v in m.items()} for m in metrics]
+    return evals, [{k: _finite(v) if k not in ("env_steps", "updates") else v for k, v in m.items()} for m in metrics]
 
 
 def _launch_groups(launches: list[dict] | None, attempts: int) -> list[list[dict] | None]:

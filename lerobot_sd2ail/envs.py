@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import functools
+import gc
 import logging
 import os
 import platform
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -146,6 +148,10 @@ def _task_spaces(task: str, task_kwargs: tuple[tuple[str, bool | int | float | s
         raise
     except ENV_ERRORS as e:
         raise TaskKwargsError(task, kwargs, e) from e
+    except RuntimeError as e:  # MuJoCo reads MUJOCO_GL when Gymnasium's MuJoCo envs are first imported
+        if "MUJOCO_GL" not in str(e):
+            raise
+        raise ConfigError(f"{e}: set it to egl, osmesa or glfw, or unset it") from e
     try:
         env.reset(seed=0)
         if isinstance(env.action_space, gym.spaces.Box):
@@ -216,6 +222,33 @@ def make_lerobot_env(
     render = {"render_mode": "rgb_array", "width": render_width, "height": render_height} if render_every else {}
     inner = make_task_env(task, task_kwargs, **render).unwrapped
     return LeRobotMujocoWrapper(inner, task, render_every, render_width, render_height)
+
+
+def check_rendering(env: MujocoEnv) -> None:
+    """Draw one frame of `env`'s task as its evaluations will, so that an OpenGL backend that does not work is one
+    clear error before training starts, not a traceback at the first evaluation (nothing to check at render_every=0)."""
+    if env.render_every <= 0:
+        return
+    reason, unraisable = None, sys.unraisablehook
+    sys.unraisablehook = lambda _: None  # a half-made renderer fails again in its __del__: not worth a traceback
+    try:
+        probe = make_lerobot_env(env.task, env.task_kwargs, 1, env.render_width, env.render_height)
+        try:
+            probe.reset(seed=0)
+            probe.render()
+        finally:
+            probe.close()
+    except InputError:
+        raise
+    except Exception as e:  # noqa: BLE001 (each OpenGL backend fails in its own way)
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    finally:
+        gc.collect()  # once the failure's traceback is gone, so is the renderer it held
+        sys.unraisablehook = unraisable
+    if reason is not None:
+        raise ConfigError(f"MuJoCo cannot draw the evaluation's frames with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                          f"({reason}): install that backend, choose another (MUJOCO_GL=egl, osmesa or glfw), or "
+                          "pass --env.render_every=0 (evaluations without video frames)")
 
 
 def wrapper_id(task: str) -> str:

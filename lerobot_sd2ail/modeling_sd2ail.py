@@ -27,6 +27,7 @@ from lerobot_sd2ail.context import (
     warn_if_steps_changed,
 )
 from lerobot_sd2ail.datasets import ExpertArrays, load_expert_arrays
+from lerobot_sd2ail.envs import check_rendering
 from lerobot_sd2ail.hub import check_can_push, hub_errors, load_pseudo_seed, push_pseudo_export
 from lerobot_sd2ail.learner import Learner
 from lerobot_sd2ail.model import SD2AILModel
@@ -56,6 +57,8 @@ class SD2AILPolicy(SD2AILModel):
                 check_can_push(f"--policy.pseudo_export_repo_id={config.pseudo_export_repo_id} pushes the "
                                "pseudo-experts at the end of training", config.pseudo_export_repo_id,
                                private_dataset=bool(config.private))
+        if context is not None and context.env_type == "mujoco" and getattr(context.train_cfg, "eval_freq", 0):
+            check_rendering(context.train_cfg.env)  # its evaluations draw frames: fail now, not at the first one
         if dataset_meta is not None:  # the task and the env's action bounds, which the model is built with
             resolve_task(config, context, dataset_meta)
         super().__init__(config, dataset_stats)

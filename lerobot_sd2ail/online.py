@@ -137,6 +137,8 @@ class OnlineRun:
         if (c := self.collector) is not None:
             metrics.update(env_steps=c.env_steps, episodes=c.episodes, train_episode_return=c.last_return,
                            train_episode_length=c.last_length if c.episodes else float("nan"))  # nan: none ended
+        else:  # the BC row steps no env: its clock is its updates
+            metrics["updates"] = self.updates
         if self.pseudo is not None:  # tau and admission of the last synthesis (every disc_updates_every updates)
             metrics.update(tau=self.tau_conf, pseudo_buffer=len(self.pseudo), pseudo_admitted=self.admitted)
             metrics["pseudo_admission_rate"] = self.admitted / config.num_generated_per_update

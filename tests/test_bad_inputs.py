@@ -339,6 +339,37 @@ def test_lerobot_train_bad_input(case: str, hopper_demos: Path, tmp_path: Path):
     assert snapshot(tmp_path, hopper_demos) == before and not (tmp_path / "run").exists()
 
 
+OSMESA_DRAWS = ("import os; os.environ['MUJOCO_GL'] = 'osmesa'\n"
+                "from lerobot_sd2ail.envs import make_lerobot_env\n"
+                "env = make_lerobot_env('Hopper-v5', None, 1, 8, 8); env.reset(seed=0); env.render()")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["bogus", "osmesa"])
+def test_an_opengl_backend_that_cannot_draw_is_refused_before_the_first_update(hopper_demos: Path, tmp_path: Path,
+                                                                               backend: str):
+    """lerobot-train's evaluations draw frames: a MUJOCO_GL that MuJoCo does not know is refused as the env is
+    parsed; one whose library is missing (OSMesa, where it is not installed) before the first update, not with a
+    traceback at the first evaluation after eval_freq steps of training."""
+    if backend == "osmesa" and subprocess.run([sys.executable, "-c", OSMESA_DRAWS], env=ENV, capture_output=True,
+                                              timeout=300).returncode == 0:
+        pytest.skip("OSMesa draws frames on this machine")
+    args = [*[a for a in TINY if not a.startswith("--env.render_every")], *demos()(tmp_path, hopper_demos),
+            "--steps=100", "--eval_freq=60", "--env.render_every=50", f"--output_dir={tmp_path / 'run'}"]
+    result = subprocess.run([str(BIN / "lerobot-train"), *args], env={**ENV, "MUJOCO_GL": backend},
+                            capture_output=True, text=True, timeout=600)
+    if backend == "bogus":
+        assert_one_line_error(result, "invalid value for environment variable MUJOCO_GL: bogus: set it to egl, "
+                                      "osmesa or glfw, or unset it")
+    else:
+        assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-3000:]
+        last = result.stderr.strip().splitlines()[-1]
+        assert last.startswith("error: MuJoCo cannot draw the evaluation's frames with MUJOCO_GL=osmesa (") and (
+            last.endswith("): install that backend, choose another (MUJOCO_GL=egl, osmesa or glfw), or pass "
+                          "--env.render_every=0 (evaluations without video frames)")), last
+    assert "Eval policy" not in result.stdout + result.stderr and not (tmp_path / "run" / "checkpoints").exists()
+
+
 def saved_config_with(tmp: Path, **values) -> Path:
     checkpoint = tmp / "checkpoint"
     shutil.copytree(EXPERTS / "hopper", checkpoint)

@@ -95,6 +95,19 @@ def test_every_variant_builds_and_trains_as_its_name_says(hopper_demos, override
     assert ("loss_gp" in metrics) == ("gradient_penalty_weight" in overrides)
 
 
+def test_the_bc_rows_logged_metrics_reach_the_bench_report_by_update(hopper_demos, caplog):
+    """The BC row steps no env: its log lines carry its updates, which the bench's log parser keys them by."""
+    import logging
+
+    from lerobot_sd2ail.bench_report import parse_log
+
+    policy = make(hopper_demos, behavior_cloning=True, log_freq=5)
+    with caplog.at_level(logging.INFO, logger="lerobot_sd2ail"):
+        train_steps(policy, 10)
+    _, metrics = parse_log(caplog.text)
+    assert [m["updates"] for m in metrics] == [5, 10] and all("loss_bc" in m for m in metrics)
+
+
 @pytest.mark.parametrize("bc_loss", ["nll", "mse"])
 def test_the_bc_row_trains_on_the_chosen_bc_loss_of_the_expert_batch_it_draws(hopper_demos, bc_loss):
     policy = make(hopper_demos, behavior_cloning=True, bc_loss=bc_loss)
