@@ -89,7 +89,8 @@ def read_minari(folder: Path) -> tuple[Trajectories, dict[str, Any]]:
             episodes.append(_per_step(where, arrays, MINARI_KEYS[2:]))
     if not episodes:
         raise DatasetValidationError(f"{path} has no episode_<id> groups")
-    info = {"dataset_id": metadata.get("dataset_id"), "env_id": _env_id(metadata.get("env_spec"), metadata_files)}
+    info = {"dataset_id": metadata.get("dataset_id"), "env_id": _env_id(metadata.get("env_spec"), metadata_files),
+            "episode_ids": [int(n.removeprefix("episode_")) for n in names]}  # Minari's ids, not list positions
     columns = {key: np.concatenate([episode[key] for episode in episodes]) for key in MINARI_KEYS}
     data = Trajectories(
         columns["observations"], columns["actions"], columns["rewards"], columns["terminations"].astype(bool),
@@ -139,12 +140,14 @@ def convert_dataset(
     # another version of the same env is allowed
     if isinstance(recorded, str) and recorded and _env_name(recorded) != _env_name(task):
         raise DatasetValidationError(f"{source} was recorded on {recorded} (its env_spec), not on {task}")
+    ids = info.pop("episode_ids", None) or list(range(len(data.lengths)))  # the source's own episode numbers
     kept = list(range(len(data.lengths)))
     if keep_best is not None:
         if not 1 <= keep_best <= len(kept):
             raise DatasetValidationError(f"--keep-best {keep_best} but {source} has {len(kept)} episodes")
         kept = sorted(np.argsort(-np.asarray(data.returns), kind="stable")[:keep_best].tolist())
         data = data.select(kept)
+    kept = [ids[i] for i in kept]
     clipped = None
     if clip_actions and np.asarray(data.actions).dtype.kind in "fiu" and np.ndim(data.actions) == 2:
         spaces = data_format(task, task_kwargs)

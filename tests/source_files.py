@@ -31,10 +31,11 @@ def write_h5(path: Path, arrays: dict[str, np.ndarray]) -> Path:
     return path
 
 
-def write_minari(folder: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
+def write_minari(folder: Path, episodes: list[dict[str, np.ndarray]], ids: list[int] | None = None) -> Path:
+    """A Minari HDF5 dataset of `episodes` in groups episode_<id> (ids 0, 1, ... unless given)."""
     (folder / "data").mkdir(parents=True)
     with h5py.File(folder / "data" / "main_data.hdf5", "w") as f:
-        for i, episode in enumerate(episodes):
+        for i, episode in zip(ids or range(len(episodes)), episodes, strict=True):
             group = f.create_group(f"episode_{i}")
             for key, value in episode.items():
                 group.create_dataset(key, data=value)

@@ -69,6 +69,17 @@ def test_convert_minari(tmp_path: Path, capsys):
     assert source_info["dataset_id"] == "mujoco/hopper/test-v0"
 
 
+def test_a_minari_conversion_names_minaris_own_episode_ids(tmp_path: Path, capsys):
+    episodes = [minari_episode(5, 0), minari_episode(6, 1), minari_episode(4, 2)]
+    source = write_minari(tmp_path / "hopper-test-v0", episodes, ids=[0, 2, 10])
+    assert run_cli(["convert", "--source", str(source)] + output_args(tmp_path / "all"), capsys)[0] == 0
+    assert read_sd2ail_metadata(tmp_path / "all")["source"]["episodes"] == [0, 2, 10]
+    best = int(np.argmax([e["rewards"].sum() for e in episodes]))
+    argv = ["convert", "--source", str(source), "--keep-best", "1"] + output_args(tmp_path / "best")
+    assert run_cli(argv, capsys)[0] == 0
+    assert read_sd2ail_metadata(tmp_path / "best")["source"]["episodes"] == [[0, 2, 10][best]]
+
+
 def test_convert_minari_of_another_version_of_the_task(tmp_path: Path, capsys):
     """A Minari dataset recorded on Hopper-v4 converts for Hopper-v5 (same env, other version); its id is kept."""
     source = write_minari(tmp_path / "hopper-v4", [minari_episode(5, 0), minari_episode(4, 1)])
