@@ -252,7 +252,9 @@ def test_table_and_plots_from_the_json(bench: dict):
 def test_analysis_metrics_over_training(bench: dict):
     results = json.loads((bench["out"] / "results.json").read_text())
     runs = {r["variant"]: r for r in results["runs"]}
-    assert all("fd_pseudo_real" in m for m in runs["sd2ail"]["analysis"])
+    first, *synthesized = runs["sd2ail"]["analysis"]  # logged at the first update (env step 50), before any synthesis
+    assert first["env_steps"] == 50 and "fd_pseudo_real" not in first
+    assert synthesized and all("fd_pseudo_real" in m for m in synthesized)
     assert not any("fd_pseudo_real" in m for m in runs["diffail"]["analysis"])  # DiffAIL has no pseudo-experts
     for variant, run in runs.items():
         assert len(run["analysis"]) >= 3 and all(-1 <= m["reward_env_corr"] <= 1 for m in run["analysis"])
@@ -264,7 +266,7 @@ def test_analysis_metrics_over_training(bench: dict):
         fd = analysis.frechet_distance(torch.cat([obs, state["agent.action"][:50]], -1), state["expert0.data"])
         assert all(m["fd_random_real"] == pytest.approx(fd, rel=1e-3) for m in run["analysis"]), variant
     row = next(r for r in results["table"] if r["variant"] == "SD2AIL")
-    fd_pseudo = [m["fd_pseudo_real"] for m in runs["sd2ail"]["analysis"]]
+    fd_pseudo = [m["fd_pseudo_real"] for m in synthesized]
     assert row["fd_pseudo_real"] == pytest.approx(np.mean(fd_pseudo[-5:]))
 
 
@@ -290,7 +292,9 @@ def test_discriminator_diagnostics_over_training(bench: dict):
     runs = {r["variant"]: r for r in results["runs"]}
     for variant, run in runs.items():
         assert all(0 <= m["d_real"] <= 1 and 0 <= m["d_agent"] <= 1 for m in run["analysis"]), variant
-    assert all(0 <= m["d_pseudo"] <= 1 and 0 <= m["pseudo_admission_rate"] <= 1 for m in runs["sd2ail"]["analysis"])
+    first, *synthesized = runs["sd2ail"]["analysis"]  # the first update's batch has no pseudo-experts yet
+    assert "d_pseudo" not in first and 0 <= first["pseudo_admission_rate"] <= 1
+    assert all(0 <= m["d_pseudo"] <= 1 and 0 <= m["pseudo_admission_rate"] <= 1 for m in synthesized)
     assert not any("d_pseudo" in m or "pseudo_admission_rate" in m for m in runs["diffail"]["analysis"])
     table = (bench["out"] / "table.md").read_text().split("## Discriminator diagnostics")[1]
     for variant, label in zip(VARIANTS, ("SD2AIL", "DiffAIL"), strict=True):

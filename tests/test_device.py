@@ -30,9 +30,9 @@ def run_tensors(run) -> dict[str, Tensor]:
 @pytest.mark.parametrize("device", DEVICES)
 def test_every_training_tensor_lives_on_the_policy_device(hopper_demos, device):
     policy = make(hopper_demos, device=device, log_freq=5)  # log steps run the analyses on the device too
-    _, metrics = train_steps(policy, 29)
+    _, metrics = train_steps(policy, 30)
     run = policy.online_run
-    assert run.updates == 10 and len(run.pseudo) > 0 and len(run.replay) == 29  # the last update is a log step
+    assert run.updates == 11 and len(run.pseudo) > 0 and len(run.replay) == 30  # lerobot step 30: a log step
     placed = {**run_tensors(run), **dict(policy.named_parameters()), **dict(policy.named_buffers())}
     wrong = {name: str(t.device) for name, t in placed.items() if t.device.type != device}
     assert not wrong  # on the CPU this holds whatever the code does: the cuda case is the placement check

@@ -225,7 +225,8 @@ def test_checkpoint_on_signal_decides_whether_the_run_takes_sigint_and_sigterm(h
 
 def test_the_runs_signal_handlers_hold_through_the_last_update_and_go_back_after_it(hopper_demos):
     """A SIGTERM during the last update's backward, step or synthesis is noted (the run finishes and lerobot-train
-    saves), not the default kill; after the last `update()` lerobot-train's save, eval and push take signals again."""
+    saves), not the default kill; after the last `update()` a first signal lets lerobot-train's save, eval and push
+    finish, and gives the handlers back."""
     import signal
     from types import SimpleNamespace
 
@@ -244,6 +245,8 @@ def test_the_runs_signal_handlers_hold_through_the_last_update_and_go_back_after
         trainer.optimizer.step()
         assert all(signal.getsignal(s) == ours for s in handlers)
         policy.update()
+        assert all(signal.getsignal(s) == policy.online_run.signals._finishing for s in handlers)
+        policy.online_run.signals._finishing(signal.SIGTERM, None)
         assert all(signal.getsignal(s) == handlers[s] for s in handlers)
     finally:
         for sig, handler in handlers.items():
