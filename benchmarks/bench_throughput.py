@@ -51,6 +51,7 @@ VARIANTS = {
     "sd2ail_compiled": ["--policy.compile_model=true"],
 }
 RATE = re.compile(r"sd2ail .*env_steps_per_s=([0-9.e+]+)")
+LOGGED_AT = re.compile(r"sd2ail .*\benv_steps=(\d+)")
 CUDA_PEAK = re.compile(r"sd2ail .*cuda_peak_mib=([0-9.e+]+)")
 SB3_SCRIPT = """
 import sys, time, gymnasium as gym, torch
@@ -100,19 +101,24 @@ def lerobot_train(
     log = (tmp / "log.txt").open("w")
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
     proc.log_path = tmp / "log.txt"  # type: ignore[attr-defined]
+    proc.warmup = warmup  # type: ignore[attr-defined]
     return proc
 
 
 def finish(proc: subprocess.Popen) -> dict:
-    """Wait for a run; env-steps/s of each logged interval after the first (which holds the random warm-up and, for
-    compiled passes, the compilation), and peak RSS."""
+    """Wait for a run; env-steps/s of each logged interval after the first that holds updates (the intervals up to it
+    hold the random warm-up and, for compiled passes, the compilation), and peak RSS."""
     _, status, usage = os.wait4(proc.pid, 0)
     text = proc.log_path.read_text()  # type: ignore[attr-defined]
     if os.waitstatus_to_exitcode(status) != 0:
         raise RuntimeError(f"lerobot-train failed:\n{text[-3000:]}")
     rates = [float(m) for m in RATE.findall(text)]
+    ends = [int(m) for m in LOGGED_AT.findall(text)]
+    first = next(i for i, end in enumerate(ends) if end > proc.warmup) + 1  # type: ignore[attr-defined]
+    seconds = [(end - start) / rate for start, end, rate in zip([0, *ends], ends, rates[:first], strict=False)]
     gpu_peaks = [float(m) for m in CUDA_PEAK.findall(text)]
-    return {"env_steps_per_s": statistics.median(rates[1:]), "intervals": rates[1:], "first_interval": rates[0],
+    return {"env_steps_per_s": statistics.median(rates[first:]), "intervals": rates[first:],
+            "first_interval": ends[first - 1] / sum(seconds),
             "peak_rss_mib": usage.ru_maxrss / 1024, "peak_gpu_mib": max(gpu_peaks) if gpu_peaks else None}
 
 

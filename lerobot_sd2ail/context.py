@@ -144,12 +144,15 @@ def apply_changed_optimizer_settings(config: SD2AILConfig, parts: list[tuple[Any
     optimizer = loop.get("optimizer") if loop else None
     if optimizer is None or len(optimizer.param_groups) != len(parts):
         return
+    warned: set[str] = set()  # sac_betas is the betas of three parts: one warning
     for group, (_, lr, betas) in zip(optimizer.param_groups, parts, strict=True):
         for key, field in (("lr", lr), ("betas", betas)):
             now = getattr(config, field)
             now = tuple(float(b) for b in now) if key == "betas" else float(now)
             before = tuple(group[key]) if key == "betas" else group[key]
             if before != now:
-                logger.warning("sd2ail: resuming with --policy.%s=%s, not the checkpoint's %s: the run goes on with %s",
-                               field, now, before, now)
+                if field not in warned:
+                    logger.warning("sd2ail: resuming with --policy.%s=%s, not the checkpoint's %s: the run goes on "
+                                   "with %s", field, now, before, now)
+                    warned.add(field)
                 group[key] = now

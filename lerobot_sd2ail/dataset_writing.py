@@ -72,7 +72,7 @@ def write_expert_dataset(
     """Validate `data` for `task`, then write it as a new LeRobotDataset at `root` with `meta/sd2ail.json`.
 
     `provenance` (source, seed, ...) is stored in the metadata file; `episode_ids` number the episodes in error
-    messages (their index in a source they were selected from; default 0, 1, ...). If writing fails, the folders
+    messages (the source's own episode numbers; default 0, 1, ...). If writing fails, the folders
     this call created are removed.
     """
     root = Path(root)

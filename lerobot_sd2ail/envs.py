@@ -246,7 +246,8 @@ def check_rendering(env: MujocoEnv) -> None:
         gc.collect()  # once the failure's traceback is gone, so is the renderer it held
         sys.unraisablehook = unraisable
     if reason is not None:
-        raise ConfigError(f"MuJoCo cannot draw the evaluation's frames with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+        backend = os.environ.get("MUJOCO_GL", "(unset)")
+        raise ConfigError(f"MuJoCo cannot draw the evaluation's frames with MUJOCO_GL={backend} "
                           f"({reason}): install that backend, choose another (MUJOCO_GL=egl, osmesa or glfw), or "
                           "pass --env.render_every=0 (evaluations without video frames)")
 

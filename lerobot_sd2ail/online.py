@@ -139,7 +139,8 @@ class OnlineRun:
                            train_episode_length=c.last_length if c.episodes else float("nan"))  # nan: none ended
         else:  # the BC row steps no env: its clock is its updates
             metrics["updates"] = self.updates
-        if self.pseudo is not None:  # tau and admission of the last synthesis (every disc_updates_every updates)
+        if self.pseudo is not None and self.updates > 1:  # the last synthesis's tau and admission (the first follows
+            # the first update's optimizer step; then one every disc_updates_every updates)
             metrics.update(tau=self.tau_conf, pseudo_buffer=len(self.pseudo), pseudo_admitted=self.admitted)
             metrics["pseudo_admission_rate"] = self.admitted / config.num_generated_per_update
         if log_step:

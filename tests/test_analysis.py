@@ -9,10 +9,10 @@ from conftest import DEMO_REPO_ID
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 
-from lerobot_sd2ail import analysis
+from lerobot_sd2ail import analysis, run_metrics
 from lerobot_sd2ail.configuration_sd2ail import SD2AILConfig
 from lerobot_sd2ail.modeling_sd2ail import SD2AILPolicy
-from lerobot_sd2ail.run_metrics import NN_SAMPLE, TrainingAnalysis, spread_rows
+from lerobot_sd2ail.run_metrics import TrainingAnalysis, spread_rows
 
 RNG = np.random.default_rng(0)
 
@@ -119,7 +119,7 @@ def train(policy: SD2AILPolicy, steps: int, check=None) -> list[dict]:
     return logged
 
 
-def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos):
+def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos, monkeypatch):
     def spy(name: str, fn):  # noqa: ANN001, ANN202 (records each call's arguments and result)
         def wrapped(*args):  # noqa: ANN002, ANN202
             seen[name] = (args, out := fn(*args))
@@ -142,19 +142,23 @@ def test_analysis_metrics_on_log_steps_only_and_against_the_buffers(hopper_demos
         assert metrics["fd_random_real"] == pytest.approx(analysis.frechet_distance(random, real))
         reward, env_reward = seen["critic"][0][2], seen["replay"][1]["env_reward"]  # this update's agent batch
         assert metrics["reward_env_corr"] == pytest.approx(analysis.pearson(reward, env_reward), abs=1e-6)
-        assert metrics["tau"] == run.tau_conf and metrics["pseudo_buffer"] == len(run.pseudo)
+        if step == 20:  # the first update: no synthesis yet, so no tau or admission to report
+            assert "tau" not in metrics and "pseudo_admission_rate" not in metrics
+        else:
+            assert metrics["tau"] == run.tau_conf and metrics["pseudo_buffer"] == len(run.pseudo)
         parts = ("loss_d_expert", "loss_d_agent", "loss_d_pseudo")
         assert metrics["loss_discriminator"] == pytest.approx(sum(metrics.get(k, 0.0) for k in parts), rel=1e-6)
         if len(run.pseudo) >= 2:  # fewer than PSEUDO_SAMPLE: the whole buffer, newest first
             newest = run.pseudo.data[: len(run.pseudo)].flip(0)
             assert metrics["fd_pseudo_real"] == pytest.approx(analysis.frechet_distance(newest, real))
-            nn = analysis.nearest_neighbour_ratio(newest[:NN_SAMPLE], spread_rows(real, NN_SAMPLE))
+            nn = analysis.nearest_neighbour_ratio(newest[:64], spread_rows(real, 64))  # 64 of the 218 real frames
             assert metrics["nn_pseudo_real"] == pytest.approx(nn)
             checked.append(metrics["fd_pseudo_real"])
 
     checked: list[float] = []
     seen: dict = {}
     steps: list[int] = []
+    monkeypatch.setattr(run_metrics, "NN_SAMPLE", 64)  # fewer than the demos' frames: the reference is a spread sample
     policy = make_policy_for(hopper_demos)
     policy.sac.critic_loss = spy("critic", policy.sac.critic_loss)
     train(policy, 40, check)

@@ -322,8 +322,8 @@ def test_nearest_neighbour_ratio_separates_copies_from_fresh_samples():
 
 
 def test_a_fresh_start_after_a_killed_run_is_a_new_attempt_even_glued_to_its_progress_bar():
-    """A run killed outright leaves its log inside a progress-bar line (no newline): the bench's next header follows
-    it on that line, and still starts a new attempt."""
+    """A run killed outright leaves its log inside a progress-bar line (no newline): a header that follows it on that
+    line (as an older bench wrote it; the bench now starts it on a new line) still starts a new attempt."""
     first = "=== bench fresh 1: lerobot-train\nEval policy at step 50\nTraining:  68%|######8   | 102/150\r"
     second = "=== bench fresh 2: lerobot-train\nEval policy at step 50\n"
     resume = "=== bench resume 3: lerobot-train --resume=true\n"

@@ -292,8 +292,8 @@ def test_discriminator_diagnostics_over_training(bench: dict):
     runs = {r["variant"]: r for r in results["runs"]}
     for variant, run in runs.items():
         assert all(0 <= m["d_real"] <= 1 and 0 <= m["d_agent"] <= 1 for m in run["analysis"]), variant
-    first, *synthesized = runs["sd2ail"]["analysis"]  # the first update's batch has no pseudo-experts yet
-    assert "d_pseudo" not in first and 0 <= first["pseudo_admission_rate"] <= 1
+    first, *synthesized = runs["sd2ail"]["analysis"]  # the first update comes before any synthesis
+    assert "d_pseudo" not in first and "pseudo_admission_rate" not in first and "tau" not in first
     assert all(0 <= m["d_pseudo"] <= 1 and 0 <= m["pseudo_admission_rate"] <= 1 for m in synthesized)
     assert not any("d_pseudo" in m or "pseudo_admission_rate" in m for m in runs["diffail"]["analysis"])
     table = (bench["out"] / "table.md").read_text().split("## Discriminator diagnostics")[1]
